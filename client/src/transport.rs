@@ -1,0 +1,95 @@
+//! The iceoryx2 services of the protocol, opened the same way by every process.
+//!
+//! The daemon creates the request-response service with its limits; clients only open it (so a
+//! client never creates a service nobody serves). The stream services are opened-or-created by
+//! whichever side comes first, so their settings live here, once.
+
+use didsee_proto::{RequestHeader, ResponseHeader, StreamNames};
+use iceoryx2::prelude::*;
+
+use crate::ClientError;
+
+pub type Ipc = ipc::Service;
+pub type RequestResponse =
+    iceoryx2::service::port_factory::request_response::PortFactory<
+        Ipc,
+        [u8],
+        RequestHeader,
+        [u8],
+        ResponseHeader,
+    >;
+pub type EventService = iceoryx2::service::port_factory::event::PortFactory<Ipc>;
+pub type FramesService =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], RequestHeader>;
+pub type CompletedService =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], ResponseHeader>;
+
+/// Most processes one stream topic connects (camera, daemon, subscribers).
+pub const STREAM_MAX_NODES: usize = 32;
+/// Most subscribers of the completed frames.
+pub const STREAM_MAX_SUBSCRIBERS: usize = 16;
+
+pub fn service_name(name: &str) -> Result<ServiceName, ClientError> {
+    ServiceName::new(name).map_err(|e| {
+        ClientError::InvalidFrame(format!("service name '{name}' is not valid for iceoryx2: {e:?}"))
+    })
+}
+
+pub fn node(name: &str) -> Result<Node<Ipc>, ClientError> {
+    let node_name = NodeName::new(name).map_err(|e| ClientError::transport("node name", e))?;
+    NodeBuilder::new()
+        .name(&node_name)
+        // Signals are the host program's business (a robot controller has its own handlers).
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Ipc>()
+        .map_err(|e| ClientError::transport("node creation", e))
+}
+
+/// Opens (or creates) the two publish-subscribe services and two events of a stream topic.
+///
+/// Frames keep a buffer of one per subscriber with safe overflow: when the daemon is slower than
+/// the camera, the camera's newest frame replaces the unread one (newest frame wins).
+pub fn open_stream(
+    node: &Node<Ipc>,
+    topic: &str,
+) -> Result<(FramesService, EventService, CompletedService, EventService), ClientError> {
+    let names = StreamNames::new(topic);
+    let frames = node
+        .service_builder(&service_name(&names.frames)?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<RequestHeader>()
+        .enable_safe_overflow(true)
+        .subscriber_max_buffer_size(1)
+        .history_size(0)
+        .max_publishers(2)
+        .max_subscribers(4)
+        .max_nodes(STREAM_MAX_NODES)
+        .open_or_create()
+        .map_err(|e| ClientError::transport("stream frames service", e))?;
+    let frames_ready = event(node, &names.frames_ready)?;
+    let completed = node
+        .service_builder(&service_name(&names.completed)?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<ResponseHeader>()
+        .enable_safe_overflow(true)
+        .subscriber_max_buffer_size(2)
+        .subscriber_max_borrowed_samples(2)
+        .history_size(0)
+        .max_publishers(1)
+        .max_subscribers(STREAM_MAX_SUBSCRIBERS)
+        .max_nodes(STREAM_MAX_NODES)
+        .open_or_create()
+        .map_err(|e| ClientError::transport("stream completed service", e))?;
+    let completed_ready = event(node, &names.completed_ready)?;
+    Ok((frames, frames_ready, completed, completed_ready))
+}
+
+fn event(node: &Node<Ipc>, name: &str) -> Result<EventService, ClientError> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .max_notifiers(STREAM_MAX_NODES)
+        .max_listeners(STREAM_MAX_NODES)
+        .max_nodes(STREAM_MAX_NODES)
+        .open_or_create()
+        .map_err(|e| ClientError::transport("stream event service", e))
+}
