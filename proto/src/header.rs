@@ -156,7 +156,7 @@ impl Status {
 /// Header of a request (and of a frame published in streaming mode).
 ///
 /// 104 bytes, alignment 8. Every field is little-endian on the supported platforms.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 #[type_name("didsee::RequestHeader")]
 pub struct RequestHeader {
@@ -247,7 +247,9 @@ impl RequestHeader {
 }
 
 /// The daemon's time per stage of one request, in microseconds.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable,
+)]
 #[repr(C)]
 #[type_name("didsee::StageTimingsUs")]
 pub struct StageTimingsUs {
@@ -261,7 +263,7 @@ pub struct StageTimingsUs {
 /// Header of a response (and of a completed frame in streaming mode).
 ///
 /// 240 bytes, alignment 8.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 #[type_name("didsee::ResponseHeader")]
 pub struct ResponseHeader {

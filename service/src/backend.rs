@@ -1,0 +1,120 @@
+//! The one small trait every depth-completion backend implements, and the two classical ones.
+//!
+//! The daemon converts the request's raw depth to metres (NaN = missing) before calling a
+//! backend, and turns the backend's metres into the response afterwards: backends see plain
+//! buffers and know nothing about iceoryx2.
+
+use std::time::{Duration, Instant};
+
+use didsee_proto::{ColorEncoding, DepthRange};
+
+use crate::fill::{fill_missing_depth, FillMethod};
+
+/// One frame handed to a backend.
+#[derive(Debug, Clone, Copy)]
+pub struct BackendInput<'a> {
+    pub width: usize,
+    pub height: usize,
+    /// H*W*3 interleaved.
+    pub color: &'a [u8],
+    pub color_encoding: ColorEncoding,
+    /// Raw depth in metres, NaN where the sensor gave none or it lay outside `range`.
+    pub depth_m: &'a [f32],
+    /// The request's range; `None` = the backend's default.
+    pub range: Option<DepthRange>,
+    pub want_semantic: bool,
+}
+
+/// A backend's answer.
+#[derive(Debug, Clone, Default)]
+pub struct BackendOutput {
+    pub depth_m: Vec<f32>,
+    /// Class per pixel when asked for and the backend predicts one.
+    pub class_map: Option<Vec<u8>>,
+    pub num_classes: u32,
+    /// The range the backend worked in, if any.
+    pub range: Option<DepthRange>,
+    /// Time spent preparing model inputs (inside the backend).
+    pub preprocess: Duration,
+    pub model: Duration,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum BackendError {
+    #[error("{0}")]
+    Failed(String),
+}
+
+pub trait Backend {
+    /// Name shown by `didsee status`.
+    fn name(&self) -> &str;
+    fn complete(&mut self, input: &BackendInput<'_>) -> Result<BackendOutput, BackendError>;
+}
+
+/// Returns the raw depth unchanged: measures the transport alone.
+#[derive(Debug, Default)]
+pub struct NoopBackend;
+
+impl Backend for NoopBackend {
+    fn name(&self) -> &str {
+        "noop"
+    }
+    fn complete(&mut self, input: &BackendInput<'_>) -> Result<BackendOutput, BackendError> {
+        Ok(BackendOutput {
+            depth_m: input.depth_m.to_vec(),
+            range: input.range,
+            ..Default::default()
+        })
+    }
+}
+
+/// Classical baseline: valid depth kept, holes filled from valid neighbours (colour-guided).
+#[derive(Debug)]
+pub struct FillBackend {
+    pub method: FillMethod,
+}
+
+impl Default for FillBackend {
+    fn default() -> Self {
+        Self {
+            method: FillMethod::DEFAULT_GUIDED,
+        }
+    }
+}
+
+impl Backend for FillBackend {
+    fn name(&self) -> &str {
+        "fill"
+    }
+    fn complete(&mut self, input: &BackendInput<'_>) -> Result<BackendOutput, BackendError> {
+        let t = Instant::now();
+        let mut depth_m = input.depth_m.to_vec();
+        fill_missing_depth(
+            &mut depth_m,
+            input.color,
+            input.width,
+            input.height,
+            self.method,
+        );
+        Ok(BackendOutput {
+            depth_m,
+            range: input.range,
+            model: t.elapsed(),
+            ..Default::default()
+        })
+    }
+}
+
+/// The backends `--backend` accepts.
+pub const BACKENDS: &str = "fill, nearest, noop";
+
+pub fn by_name(name: &str) -> Option<Box<dyn Backend>> {
+    match name {
+        "fill" => Some(Box::new(FillBackend::default())),
+        "nearest" => Some(Box::new(FillBackend {
+            method: FillMethod::Nearest,
+        })),
+        "noop" => Some(Box::new(NoopBackend)),
+        _ => None,
+    }
+}

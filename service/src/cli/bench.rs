@@ -1,0 +1,290 @@
+//! `didsee bench transport`: round trips through the daemon with the no-op backend, beside the
+//! same copies inside one process (the floor) and over a Unix-domain socket (what a user would
+//! otherwise write).
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::mem::MaybeUninit;
+use std::os::unix::net::{UnixListener, UnixStream};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand};
+use didsee_client::{Client, Frame};
+use didsee_proto::{Limits, RequestHeader, ResponseHeader, ResponseView};
+use didsee_service::backend::NoopBackend;
+use didsee_service::daemon::respond::{handle, Scratch};
+
+#[derive(Subcommand, Debug)]
+pub enum BenchCommand {
+    /// No-op round trip: iceoryx2 daemon vs in-process copies vs Unix socket.
+    Transport(TransportArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct TransportArgs {
+    /// Concurrent clients (repeatable); default 1 and 4.
+    #[arg(long)]
+    clients: Vec<usize>,
+    /// Frame width (pair with --height, repeatable); default 640x480 and 1280x720.
+    #[arg(long)]
+    width: Vec<u32>,
+    #[arg(long)]
+    height: Vec<u32>,
+    /// Measured round trips per client (after 20 warm-up ones).
+    #[arg(long, default_value_t = 300)]
+    requests: usize,
+}
+
+pub fn run(cmd: BenchCommand) -> Result<()> {
+    match cmd {
+        BenchCommand::Transport(a) => transport(a),
+    }
+}
+
+struct Row {
+    case: &'static str,
+    clients: usize,
+    size: String,
+    p50_us: f64,
+    p99_us: f64,
+    per_s: f64,
+}
+
+fn percentile(sorted: &[Duration], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() - 1) as f64 * p).round() as usize;
+    sorted[i].as_secs_f64() * 1e6
+}
+
+fn row(case: &'static str, clients: usize, w: u32, h: u32, mut lat: Vec<Duration>, wall: Duration) -> Row {
+    lat.sort();
+    Row {
+        case,
+        clients,
+        size: format!("{w}x{h}"),
+        p50_us: percentile(&lat, 0.5),
+        p99_us: percentile(&lat, 0.99),
+        per_s: lat.len() as f64 / wall.as_secs_f64(),
+    }
+}
+
+/// A synthetic frame: RGB gradient, u16 depth with a few holes.
+fn frame_data(w: u32, h: u32) -> (Vec<u8>, Vec<u16>) {
+    let n = (w * h) as usize;
+    let rgb = (0..n * 3).map(|i| (i % 251) as u8).collect();
+    let depth = (0..n)
+        .map(|i| if i % 17 == 0 { 0 } else { 500 + (i % 1000) as u16 })
+        .collect();
+    (rgb, depth)
+}
+
+struct Daemon(Child);
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        let pid = nix::unistd::Pid::from_raw(self.0.id() as i32);
+        let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+        let _ = self.0.wait();
+    }
+}
+
+fn start_daemon(service: &str, max_clients: usize) -> Result<Daemon> {
+    let exe = std::env::current_exe()?;
+    let mut child = Command::new(exe)
+        .args(["serve", "--backend", "noop", "--service", service])
+        .args(["--max-clients", &max_clients.to_string()])
+        .stdout(Stdio::piped())
+        .env("DIDSEE_LOG", "warn")
+        .spawn()
+        .context("starting the daemon")?;
+    let stdout = child.stdout.take().context("daemon stdout")?;
+    let daemon = Daemon(child);
+    for line in BufReader::new(stdout).lines() {
+        if line?.contains("ready") {
+            return Ok(daemon);
+        }
+    }
+    bail!("the benchmark daemon exited before it was ready")
+}
+
+fn iceoryx_round_trips(service: &str, clients: usize, w: u32, h: u32, n: usize) -> Result<Row> {
+    let t = Instant::now();
+    let handles: Vec<_> = (0..clients)
+        .map(|_| {
+            let service = service.to_string();
+            std::thread::spawn(move || -> Result<Vec<Duration>> {
+                let (rgb, depth) = frame_data(w, h);
+                let frame = Frame::realsense(w, h, &rgb, &depth, 0.001);
+                let mut client = Client::connect(&service)?;
+                for _ in 0..20 {
+                    client.complete(&frame)?;
+                }
+                let mut lat = Vec::with_capacity(n);
+                for _ in 0..n {
+                    let t = Instant::now();
+                    let done = client.complete(&frame)?;
+                    lat.push(t.elapsed());
+                    std::hint::black_box(done);
+                }
+                Ok(lat)
+            })
+        })
+        .collect();
+    let mut lat = Vec::new();
+    for hnd in handles {
+        lat.extend(hnd.join().map_err(|_| anyhow::anyhow!("client thread panicked"))??);
+    }
+    Ok(row("iceoryx2 daemon", clients, w, h, lat, t.elapsed()))
+}
+
+/// The request's bytes written, processed by the same code the daemon runs, the answer copied
+/// out: everything but the transport.
+fn in_process_floor(w: u32, h: u32, n: usize) -> Row {
+    let (rgb, depth) = frame_data(w, h);
+    let frame = Frame::realsense(w, h, &rgb, &depth, 0.001);
+    let layout = frame.layout();
+    let mut request = vec![MaybeUninit::<u8>::uninit(); layout.total_len];
+    let mut scratch = Scratch::default();
+    let mut backend = NoopBackend;
+    let mut response: Vec<MaybeUninit<u8>> = Vec::new();
+    let mut lat = Vec::with_capacity(n);
+    let t0 = Instant::now();
+    for i in 0..n + 20 {
+        let t = Instant::now();
+        frame.write_payload(&mut request);
+        // SAFETY: `write_payload` initialised every byte.
+        let req: &[u8] = unsafe { &*(request.as_slice() as *const [MaybeUninit<u8>] as *const [u8]) };
+        let header = frame.header();
+        let mut outcome = handle(&header, req, &Limits::default(), &mut backend, &mut scratch, Duration::ZERO, Vec::new);
+        response.resize(outcome.payload_len(), MaybeUninit::uninit());
+        outcome.write(&mut response);
+        outcome.finish_timings();
+        // SAFETY: `Outcome::write` initialised every byte.
+        let resp: &[u8] = unsafe { &*(response.as_slice() as *const [MaybeUninit<u8>] as *const [u8]) };
+        let view = ResponseView::new(&outcome.header, resp).map(|v| v.depth_m.to_vec());
+        std::hint::black_box(view.ok());
+        if i >= 20 {
+            lat.push(t.elapsed());
+        }
+    }
+    row("in-process floor", 1, w, h, lat, t0.elapsed())
+}
+
+fn uds_server(listener: UnixListener) {
+    for stream in listener.incoming() {
+        let Ok(mut s) = stream else { return };
+        std::thread::spawn(move || {
+            let mut scratch = Scratch::default();
+            let mut backend = NoopBackend;
+            let mut payload = Vec::new();
+            let mut hdr = [0u8; size_of::<RequestHeader>()];
+            let mut len = [0u8; 8];
+            while s.read_exact(&mut hdr).is_ok() && s.read_exact(&mut len).is_ok() {
+                let header: RequestHeader = bytemuck::pod_read_unaligned(&hdr);
+                payload.resize(u64::from_le_bytes(len) as usize, 0);
+                if s.read_exact(&mut payload).is_err() {
+                    return;
+                }
+                let mut outcome = handle(&header, &payload, &Limits::default(), &mut backend, &mut scratch, Duration::ZERO, Vec::new);
+                let mut out = vec![MaybeUninit::<u8>::uninit(); outcome.payload_len()];
+                outcome.write(&mut out);
+                outcome.finish_timings();
+                // SAFETY: `Outcome::write` initialised every byte.
+                let out: &[u8] = unsafe { &*(out.as_slice() as *const [MaybeUninit<u8>] as *const [u8]) };
+                let ok = s.write_all(bytemuck::bytes_of(&outcome.header)).is_ok()
+                    && s.write_all(&(out.len() as u64).to_le_bytes()).is_ok()
+                    && s.write_all(out).is_ok();
+                if !ok {
+                    return;
+                }
+            }
+        });
+    }
+}
+
+fn uds_round_trips(path: &std::path::Path, clients: usize, w: u32, h: u32, n: usize) -> Result<Row> {
+    let t = Instant::now();
+    let handles: Vec<_> = (0..clients)
+        .map(|_| {
+            let path = path.to_path_buf();
+            std::thread::spawn(move || -> Result<Vec<Duration>> {
+                let (rgb, depth) = frame_data(w, h);
+                let frame = Frame::realsense(w, h, &rgb, &depth, 0.001);
+                let mut s = UnixStream::connect(&path)?;
+                let mut req = vec![MaybeUninit::<u8>::uninit(); frame.layout().total_len];
+                let mut rhdr = [0u8; size_of::<ResponseHeader>()];
+                let mut len = [0u8; 8];
+                let mut resp = Vec::new();
+                let mut lat = Vec::with_capacity(n);
+                for i in 0..n + 20 {
+                    let t = Instant::now();
+                    frame.write_payload(&mut req);
+                    // SAFETY: `write_payload` initialised every byte.
+                    let bytes: &[u8] = unsafe { &*(req.as_slice() as *const [MaybeUninit<u8>] as *const [u8]) };
+                    s.write_all(bytemuck::bytes_of(&frame.header()))?;
+                    s.write_all(&(bytes.len() as u64).to_le_bytes())?;
+                    s.write_all(bytes)?;
+                    s.read_exact(&mut rhdr)?;
+                    s.read_exact(&mut len)?;
+                    resp.resize(u64::from_le_bytes(len) as usize, 0);
+                    s.read_exact(&mut resp)?;
+                    let h: ResponseHeader = bytemuck::pod_read_unaligned(&rhdr);
+                    let depth = ResponseView::new(&h, &resp).map(|v| v.depth_m.to_vec());
+                    std::hint::black_box(depth.ok());
+                    if i >= 20 {
+                        lat.push(t.elapsed());
+                    }
+                }
+                Ok(lat)
+            })
+        })
+        .collect();
+    let mut lat = Vec::new();
+    for hnd in handles {
+        lat.extend(hnd.join().map_err(|_| anyhow::anyhow!("client thread panicked"))??);
+    }
+    Ok(row("unix socket", clients, w, h, lat, t.elapsed()))
+}
+
+fn transport(a: TransportArgs) -> Result<()> {
+    let clients = if a.clients.is_empty() { vec![1, 4] } else { a.clients.clone() };
+    if a.width.len() != a.height.len() {
+        bail!("--width and --height must be given the same number of times");
+    }
+    let sizes: Vec<(u32, u32)> = if a.width.is_empty() {
+        vec![(640, 480), (1280, 720)]
+    } else {
+        a.width.iter().copied().zip(a.height.iter().copied()).collect()
+    };
+    let max_clients = clients.iter().copied().max().unwrap_or(1);
+    let service = format!("didsee/bench-{}", std::process::id());
+    let _daemon = start_daemon(&service, max_clients)?;
+    let dir = std::env::temp_dir().join(format!("didsee-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let sock = dir.join("uds.sock");
+    let _ = std::fs::remove_file(&sock);
+    let listener = UnixListener::bind(&sock).context("binding the Unix socket")?;
+    std::thread::spawn(move || uds_server(listener));
+
+    let mut rows = Vec::new();
+    for &(w, h) in &sizes {
+        rows.push(in_process_floor(w, h, a.requests));
+        for &c in &clients {
+            rows.push(iceoryx_round_trips(&service, c, w, h, a.requests)?);
+            rows.push(uds_round_trips(&sock, c, w, h, a.requests)?);
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    println!("| transport | clients | frame | p50 (us) | p99 (us) | aggregate req/s |");
+    println!("|---|---|---|---|---|---|");
+    for r in &rows {
+        println!(
+            "| {} | {} | {} | {:.0} | {:.0} | {:.0} |",
+            r.case, r.clients, r.size, r.p50_us, r.p99_us, r.per_s
+        );
+    }
+    Ok(())
+}

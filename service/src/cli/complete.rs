@@ -1,0 +1,144 @@
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use didsee_client::{Client, ClientOptions, Completed, Frame};
+use didsee_proto::{DepthRange, DepthRangePreset, DEFAULT_SERVICE};
+use didsee_service::output::{
+    depth_color_image, finite_range, read_depth, read_rgb, write_depth_npy, write_depth_png_mm,
+    write_ply, write_rgb_png, DepthFile,
+};
+use serde_json::json;
+
+#[derive(Args, Debug)]
+pub struct CompleteArgs {
+    /// Colour image (8-bit PNG/JPEG, RGB).
+    #[arg(long)]
+    rgb: PathBuf,
+    /// Raw depth aligned to the colour image: 16-bit PNG (units x --depth-scale) or float32 .npy
+    /// in metres. 0 / NaN = missing.
+    #[arg(long)]
+    depth: PathBuf,
+    /// Metres per unit of a 16-bit depth PNG (0.001 = millimetres, D435; 0.00025 = L515).
+    #[arg(long, default_value_t = 0.001)]
+    depth_scale: f32,
+    /// Camera intrinsics in pixels, "fx,fy,cx,cy"; enables points.ply.
+    #[arg(long, value_name = "FX,FY,CX,CY")]
+    intrinsics: Option<String>,
+    /// Depth range: "MIN,MAX" in metres, or a preset: transcg, clearpose, dreds, std, auto.
+    #[arg(long, value_name = "MIN,MAX|PRESET")]
+    range: Option<String>,
+    /// Also ask for the semantic class map (backends that predict one).
+    #[arg(long)]
+    semantic: bool,
+    /// iceoryx2 service name of the daemon.
+    #[arg(long, default_value = DEFAULT_SERVICE)]
+    service: String,
+    /// Seconds to wait for the answer.
+    #[arg(long, default_value_t = 120.0)]
+    timeout: f64,
+    /// Output folder.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn parse_floats<const N: usize>(flag: &str, s: &str) -> Result<[f32; N]> {
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f32>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("{flag} '{s}': expected {N} comma-separated numbers"))?;
+    v.try_into()
+        .map_err(|v: Vec<f32>| anyhow::anyhow!("{flag} '{s}': expected {N} numbers, got {}", v.len()))
+}
+
+pub fn run(a: CompleteArgs) -> Result<()> {
+    let (w, h, rgb) = read_rgb(&a.rgb)?;
+    let (dw, dh, depth) = read_depth(&a.depth)?;
+    if (dw, dh) != (w, h) {
+        bail!(
+            "--depth is {dw}x{dh} but --rgb is {w}x{h}: depth must be aligned to the colour image"
+        );
+    }
+    let mut frame = match &depth {
+        DepthFile::U16(units) => Frame::realsense(w, h, &rgb, units, a.depth_scale),
+        DepthFile::F32Metres(m) => Frame::metres(w, h, &rgb, m),
+    };
+    if let Some(k) = &a.intrinsics {
+        let [fx, fy, cx, cy] = parse_floats::<4>("--intrinsics", k)?;
+        frame = frame.with_intrinsics(fx, fy, cx, cy).with_points();
+    }
+    if let Some(r) = &a.range {
+        frame = match DepthRangePreset::from_name(r) {
+            Some(p) => frame.with_preset(p),
+            None => {
+                let [lo, hi] = parse_floats::<2>("--range", r)?;
+                frame.with_range_m(
+                    DepthRange::new(lo, hi).map_err(|e| anyhow::anyhow!("--range: {e}"))?,
+                )
+            }
+        };
+    }
+    if a.semantic {
+        frame = frame.with_semantic();
+    }
+    if !(a.timeout.is_finite() && a.timeout > 0.0) {
+        bail!("--timeout {}: must be a positive number of seconds", a.timeout);
+    }
+    let options = ClientOptions {
+        timeout: Duration::from_secs_f64(a.timeout),
+        ..Default::default()
+    };
+    let mut client = Client::connect_with(&a.service, options)?;
+    let done = client.complete(&frame)?;
+    write_outputs(&a.out, &done, &rgb)?;
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
+/// Writes depth.png (mm), depth.npy (m), depth_color.png, points.ply, summary.json.
+pub fn write_outputs(out: &Path, done: &Completed, rgb: &[u8]) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let (w, h) = (done.width, done.height);
+    write_depth_png_mm(&out.join("depth.png"), &done.depth_m, w, h)?;
+    write_depth_npy(&out.join("depth.npy"), &done.depth_m, w, h)?;
+    let (lo, hi) = done
+        .range
+        .map(|r| (r.min_m, r.max_m))
+        .or_else(|| finite_range(&done.depth_m))
+        .unwrap_or((0.0, 1.0));
+    write_rgb_png(
+        &out.join("depth_color.png"),
+        depth_color_image(&done.depth_m, w, h, lo, hi),
+        w,
+        h,
+    )?;
+    let mut points = None;
+    if let Some(p) = &done.points_m {
+        points = Some(write_ply(&out.join("points.ply"), p, rgb)?);
+    }
+    let summary = json!({
+        "request_id": done.request_id,
+        "width": w,
+        "height": h,
+        "files": {
+            "depth.png": "uint16, 1 unit = 1 mm, 0 = no depth",
+            "depth.npy": "float32 metres, shape (height, width), NaN = no depth",
+            "depth_color.png": format!("turbo colour map over [{lo:.3}, {hi:.3}] m, black = no depth"),
+            "points.ply": if points.is_some() { "binary PLY, float x y z metres (x right, y down, z forward), uchar rgb" } else { "not written: no --intrinsics" },
+        },
+        "points": points,
+        "depth_range_m": done.range.map(|r| [r.min_m, r.max_m]),
+        "timings_us": {
+            "queue_wait": done.timings.queue_wait_us,
+            "preprocess": done.timings.preprocess_us,
+            "model": done.timings.model_us,
+            "postprocess": done.timings.postprocess_us,
+            "round_trip": done.round_trip.as_micros() as u64,
+        },
+    });
+    std::fs::write(out.join("summary.json"), serde_json::to_vec_pretty(&summary)?)
+        .with_context(|| format!("writing {}", out.join("summary.json").display()))?;
+    Ok(())
+}

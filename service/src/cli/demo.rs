@@ -1,0 +1,78 @@
+//! `didsee demo`: the whole product in one command.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use didsee_service::output::{write_depth_png_mm, write_rgb_png};
+use didsee_service::sample::tabletop;
+
+/// Kills the daemon child on every exit path.
+struct ChildGuard(std::process::Child);
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        let pid = nix::unistd::Pid::from_raw(self.0.id() as i32);
+        let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+        let _ = self.0.wait();
+    }
+}
+
+pub fn run(out: &Path, backend: &str) -> Result<()> {
+    let exe = std::env::current_exe().context("locating the didsee binary")?;
+    let input = out.join("input");
+    std::fs::create_dir_all(&input).with_context(|| format!("creating {}", input.display()))?;
+    let s = tabletop(320, 240);
+    let rgb_path = input.join("rgb.png");
+    let depth_path = input.join("depth_raw_mm.png");
+    write_rgb_png(&rgb_path, s.rgb.clone(), s.width, s.height)?;
+    let raw_m: Vec<f32> = s.raw_depth_mm.iter().map(|&d| d as f32 / 1000.0).collect();
+    write_depth_png_mm(&depth_path, &raw_m, s.width, s.height)?;
+    write_depth_png_mm(&input.join("depth_gt_mm.png"), &s.gt_depth_m, s.width, s.height)?;
+
+    let service = format!("didsee/demo-{}", std::process::id());
+    println!("starting daemon (backend {backend}) on service '{service}'");
+    let mut daemon = ChildGuard(
+        Command::new(&exe)
+            .args(["serve", "--backend", backend, "--service", &service])
+            .stdout(Stdio::piped())
+            .spawn()
+            .context("starting the daemon")?,
+    );
+    let stdout = daemon.0.stdout.take().context("daemon stdout")?;
+    let mut lines = BufReader::new(stdout).lines();
+    let t = Instant::now();
+    loop {
+        match lines.next() {
+            Some(Ok(l)) if l.contains("ready") => break,
+            Some(Ok(_)) => {}
+            _ => bail!("the daemon exited before it was ready (see its log above)"),
+        }
+        if t.elapsed() > Duration::from_secs(60) {
+            bail!("the daemon was not ready within 60 s");
+        }
+    }
+    let [fx, fy, cx, cy] = s.intrinsics;
+    let k = format!("{fx},{fy},{cx},{cy}");
+    let result = out.join("completed");
+    println!("completing {} from a separate client process", rgb_path.display());
+    let status = Command::new(&exe)
+        .args(["complete", "--rgb"])
+        .arg(&rgb_path)
+        .arg("--depth")
+        .arg(&depth_path)
+        .args(["--intrinsics", &k, "--service", &service, "--out"])
+        .arg(&result)
+        .status()
+        .context("running the client")?;
+    if !status.success() {
+        bail!("the client failed ({status})");
+    }
+    let summary = std::fs::read_to_string(result.join("summary.json"))?;
+    println!("{summary}");
+    println!("inputs:  {}", input.display());
+    println!("outputs: {} (depth.png mm, depth.npy m, depth_color.png, points.ply, summary.json)", result.display());
+    Ok(())
+}

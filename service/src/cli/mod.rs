@@ -1,0 +1,57 @@
+//! Command-line surface: one module per subcommand.
+
+mod bench;
+mod complete;
+mod demo;
+mod serve;
+mod status;
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use didsee_proto::DEFAULT_SERVICE;
+
+#[derive(Parser, Debug)]
+#[command(name = "didsee", version, about = "Depth completion for transparent and shiny objects, served over iceoryx2 shared memory")]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Run the daemon: keep a backend resident and answer clients until SIGINT/SIGTERM.
+    Serve(serve::ServeArgs),
+    /// Complete one RGB-D frame through a running daemon and write the results.
+    Complete(complete::CompleteArgs),
+    /// Show whether a daemon is up, its backend, clients and counters.
+    Status {
+        /// iceoryx2 service name of the daemon.
+        #[arg(long, default_value = DEFAULT_SERVICE)]
+        service: String,
+    },
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+    /// Start a daemon, complete the built-in sample frame from a separate client process,
+    /// write the outputs and print where they are.
+    Demo {
+        /// Output folder.
+        #[arg(long, default_value = "didsee-demo")]
+        out: PathBuf,
+        /// Backend the demo daemon runs.
+        #[arg(long, default_value = "fill")]
+        backend: String,
+    },
+}
+
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Serve(a) => serve::run(a),
+        Command::Complete(a) => complete::run(a),
+        Command::Status { service } => status::run(&service),
+        Command::Bench(b) => bench::run(b),
+        Command::Demo { out, backend } => demo::run(&out, &backend),
+    }
+}

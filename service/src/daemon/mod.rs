@@ -1,0 +1,475 @@
+//! `didsee serve`: the long-lived process that owns the backend and answers clients.
+//!
+//! One thread owns every iceoryx2 port (they are `!Send`). It sleeps on a WaitSet until a
+//! client's wake-up event, a camera frame or the housekeeping tick, drains the new requests
+//! into a per-client round-robin queue, and answers one request at a time, draining again in
+//! between, so a new client waits for at most one request of every other client.
+
+mod queue;
+pub mod respond;
+pub mod shm;
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use didsee_client::transport::{open_stream, service_name, Ipc};
+use didsee_client::DaemonStatus;
+use didsee_proto::{Limits, RequestHeader, ResponseHeader, ResponseLayout, ServiceNames, PROTOCOL_VERSION};
+use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::server::Server;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use tracing::{debug, info, info_span, warn};
+
+use crate::backend::Backend;
+use queue::FairQueue;
+use respond::{handle, Outcome, Scratch};
+
+type Request = ActiveRequest<Ipc, [u8], RequestHeader, [u8], ResponseHeader>;
+
+/// Settings of one daemon.
+#[derive(Debug, Clone)]
+pub struct DaemonConfig {
+    pub service: String,
+    pub max_clients: usize,
+    pub stream_topic: Option<String>,
+    pub limits: Limits,
+    /// Dead-node cleanup and queue pruning period.
+    pub housekeeping: Duration,
+    pub shm_dir: PathBuf,
+}
+
+impl Default for DaemonConfig {
+    fn default() -> Self {
+        Self {
+            service: didsee_proto::DEFAULT_SERVICE.into(),
+            max_clients: 8,
+            stream_topic: None,
+            limits: Limits::default(),
+            housekeeping: Duration::from_millis(250),
+            shm_dir: PathBuf::from("/dev/shm"),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum DaemonError {
+    #[error("another didsee daemon is already serving '{service}' (iceoryx2: {detail}); stop it or pick another --service")]
+    AlreadyRunning { service: String, detail: String },
+    #[error("shared memory: {0}")]
+    SharedMemory(String),
+    #[error("iceoryx2 {what}: {detail}")]
+    Iceoryx { what: &'static str, detail: String },
+    #[error("{0}")]
+    Client(#[from] didsee_client::ClientError),
+}
+
+fn ice(what: &'static str) -> impl Fn(&dyn core::fmt::Debug) -> DaemonError {
+    move |e| DaemonError::Iceoryx {
+        what,
+        detail: format!("{e:?}"),
+    }
+}
+
+struct Queued {
+    request: Request,
+    received_at: Instant,
+}
+
+/// Streaming mode ports.
+struct Stream {
+    topic: String,
+    frames: Subscriber<Ipc, [u8], RequestHeader>,
+    completed: Publisher<Ipc, [u8], ResponseHeader>,
+    completed_ready: Notifier<Ipc>,
+    last_seq: Option<u64>,
+    frames_completed: u64,
+    frames_dropped: u64,
+}
+
+struct Counters {
+    served: u64,
+    rejected: u64,
+    dropped: u64,
+}
+
+/// Runs until SIGINT/SIGTERM. `on_ready` is called once the service is up.
+pub fn serve(
+    config: DaemonConfig,
+    mut backend: Box<dyn Backend>,
+    on_ready: impl FnOnce(),
+) -> Result<(), DaemonError> {
+    let needed = shm::bytes_needed(config.max_clients, 640, 480);
+    let free = shm::check(&config.shm_dir, needed).map_err(DaemonError::SharedMemory)?;
+    info!(
+        free_mib = free >> 20,
+        needed_mib = needed >> 20,
+        "shared memory ok"
+    );
+
+    let node_name = NodeName::new("didsee-daemon").map_err(|e| ice("node name")(&e))?;
+    let node = NodeBuilder::new()
+        .name(&node_name)
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<Ipc>()
+        .map_err(|e| ice("node")(&e))?;
+    // A daemon that crashed leaves its server registered: clean before claiming the name.
+    node.try_cleanup_dead_nodes();
+
+    let names = ServiceNames::new(&config.service);
+    let max_clients = config.max_clients.max(1);
+    let service = node
+        .service_builder(&service_name(&names.request_response)?)
+        .request_response::<[u8], [u8]>()
+        .request_user_header::<RequestHeader>()
+        .response_user_header::<ResponseHeader>()
+        .max_servers(1)
+        .max_clients(max_clients)
+        .max_nodes(max_clients + 4)
+        .max_active_requests_per_client(2)
+        .max_loaned_requests(2)
+        .max_response_buffer_size(2)
+        .max_borrowed_responses_per_pending_response(1)
+        .open_or_create()
+        .map_err(|e| match format!("{e:?}") {
+            d if d.contains("Incompatible") || d.contains("DoesNotSupport") => {
+                DaemonError::AlreadyRunning {
+                    service: config.service.clone(),
+                    detail: d,
+                }
+            }
+            d => DaemonError::Iceoryx {
+                what: "request-response service",
+                detail: d,
+            },
+        })?;
+    let server: Server<Ipc, [u8], RequestHeader, [u8], ResponseHeader> = service
+        .server_builder()
+        .initial_max_slice_len(ResponseLayout::largest(640, 480).total_len)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .max_loaned_responses_per_request(1)
+        .create()
+        .map_err(|e| match format!("{e:?}") {
+            d if d.contains("ExceedsMaxSupportedServers") => DaemonError::AlreadyRunning {
+                service: config.service.clone(),
+                detail: d,
+            },
+            d => DaemonError::Iceoryx {
+                what: "server port",
+                detail: d,
+            },
+        })?;
+    let event = |name: &str, notifiers: usize, listeners: usize| {
+        node.service_builder(&service_name(name)?)
+            .event()
+            .max_notifiers(notifiers)
+            .max_listeners(listeners)
+            .max_nodes(max_clients + 4)
+            .open_or_create()
+            .map_err(|e| ice("event service")(&e))
+    };
+    let wake_service = event(&names.server_wake, max_clients + 2, 2)?;
+    let reply_service = event(&names.client_wake, 2, max_clients + 2)?;
+    let wake = wake_service
+        .listener_builder()
+        .create()
+        .map_err(|e| ice("wake listener")(&e))?;
+    let reply = reply_service
+        .notifier_builder()
+        .create()
+        .map_err(|e| ice("reply notifier")(&e))?;
+
+    let stream_services = match &config.stream_topic {
+        Some(topic) => Some((topic.clone(), open_stream(&node, topic)?)),
+        None => None,
+    };
+    let mut stream = None;
+    let mut frames_ready: Option<Listener<Ipc>> = None;
+    if let Some((topic, (frames, ready, completed, completed_ready))) = &stream_services {
+        stream = Some(Stream {
+            topic: topic.clone(),
+            frames: frames
+                .subscriber_builder()
+                .buffer_size(1)
+                .create()
+                .map_err(|e| ice("frame subscriber")(&e))?,
+            completed: completed
+                .publisher_builder()
+                .initial_max_slice_len(ResponseLayout::largest(640, 480).total_len)
+                .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                .max_loaned_samples(1)
+                .create()
+                .map_err(|e| ice("completed publisher")(&e))?,
+            completed_ready: completed_ready
+                .notifier_builder()
+                .create()
+                .map_err(|e| ice("completed notifier")(&e))?,
+            last_seq: None,
+            frames_completed: 0,
+            frames_dropped: 0,
+        });
+        frames_ready = Some(
+            ready
+                .listener_builder()
+                .create()
+                .map_err(|e| ice("frame listener")(&e))?,
+        );
+    }
+
+    let waitset = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<Ipc>()
+        .map_err(|e| ice("waitset")(&e))?;
+    let _wake_guard = waitset
+        .attach_notification(&wake)
+        .map_err(|e| ice("waitset attach")(&e))?;
+    let _tick_guard = waitset
+        .attach_interval(config.housekeeping)
+        .map_err(|e| ice("waitset interval")(&e))?;
+    let _frames_guard = match &frames_ready {
+        Some(l) => Some(
+            waitset
+                .attach_notification(l)
+                .map_err(|e| ice("waitset attach")(&e))?,
+        ),
+        None => None,
+    };
+
+    info!(
+        service = %config.service,
+        backend = backend.name(),
+        max_clients,
+        stream = ?config.stream_topic,
+        "serving"
+    );
+    on_ready();
+
+    let started = Instant::now();
+    let backend_name = backend.name().to_string();
+    let mut queue: FairQueue<Queued> = FairQueue::default();
+    let mut counters = Counters {
+        served: 0,
+        rejected: 0,
+        dropped: 0,
+    };
+    let mut scratch = Scratch::default();
+    let mut last_housekeeping = Instant::now();
+
+    loop {
+        match waitset.wait_and_process_once(|_| CallbackProgression::Continue) {
+            Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => break,
+            Ok(_) => {}
+            Err(e) => return Err(ice("waitset wait")(&e)),
+        }
+        // Consume the notifications so the WaitSet does not wake again for them.
+        let _ = wake.try_wait(|_| {});
+        if let Some(l) = &frames_ready {
+            let _ = l.try_wait(|_| {});
+        }
+        if last_housekeeping.elapsed() >= config.housekeeping {
+            last_housekeeping = Instant::now();
+            node.try_cleanup_dead_nodes();
+            let gone = queue.retain(|q| q.request.is_connected());
+            if gone > 0 {
+                counters.dropped += gone as u64;
+                info!(gone, "dropped queued requests of clients that disconnected");
+            }
+        }
+        loop {
+            drain(&server, &mut queue);
+            let mut worked = false;
+            if let Some(q) = queue.pop() {
+                worked = true;
+                if !q.request.is_connected() {
+                    counters.dropped += 1;
+                    debug!("client gone before its request ran: dropped");
+                    continue;
+                }
+                let h = *q.request.user_header();
+                let span = info_span!("request", id = h.request_id, w = h.width, h = h.height);
+                let _enter = span.enter();
+                let outcome = handle(
+                    &h,
+                    q.request.payload(),
+                    &config.limits,
+                    backend.as_mut(),
+                    &mut scratch,
+                    q.received_at.elapsed(),
+                    || {
+                        status_json(
+                            &config,
+                            &backend_name,
+                            service.dynamic_config().number_of_clients(),
+                            started,
+                            &counters,
+                            stream.as_ref(),
+                        )
+                    },
+                );
+                if outcome.header.status == 0 {
+                    counters.served += 1;
+                } else {
+                    counters.rejected += 1;
+                }
+                if let Err(e) = respond_to(&q.request, outcome) {
+                    warn!("could not answer request {}: {e}", h.request_id);
+                }
+                notify_client(&reply, h.reply_listener());
+            }
+            if let Some(s) = stream.as_mut() {
+                worked |= stream_once(s, &config.limits, backend.as_mut(), &mut scratch);
+            }
+            if !worked {
+                break;
+            }
+            if node.wait(Duration::ZERO).is_err() {
+                info!("termination requested");
+                return Ok(());
+            }
+        }
+    }
+    info!(served = counters.served, "shutting down");
+    Ok(())
+}
+
+fn drain(server: &Server<Ipc, [u8], RequestHeader, [u8], ResponseHeader>, queue: &mut FairQueue<Queued>) {
+    loop {
+        match server.receive() {
+            Ok(Some(request)) => {
+                let client = request.origin().value();
+                queue.push(
+                    client,
+                    Queued {
+                        request,
+                        received_at: Instant::now(),
+                    },
+                );
+            }
+            Ok(None) => break,
+            Err(e) => {
+                warn!("receive failed: {e:?}");
+                break;
+            }
+        }
+    }
+}
+
+fn respond_to(request: &Request, mut outcome: Outcome) -> Result<(), String> {
+    let mut response = request
+        .loan_slice_uninit(outcome.payload_len())
+        .map_err(|e| format!("loan: {e:?}"))?;
+    outcome.write(response.payload_mut());
+    outcome.finish_timings();
+    *response.user_header_mut() = outcome.header;
+    // SAFETY: `Outcome::write` initialised every byte of the payload.
+    let response = unsafe { response.assume_init() };
+    response.send().map_err(|e| format!("send: {e:?}"))
+}
+
+/// Wakes only the listener the asking client named in its header.
+fn notify_client(reply: &Notifier<Ipc>, listener: u128) {
+    if listener == 0 {
+        return;
+    }
+    reply.for_each_listener(|monofier, details| {
+        if details.listener_id.value() == listener {
+            let _ = monofier.notify();
+            CallbackProgression::Stop
+        } else {
+            CallbackProgression::Continue
+        }
+    });
+}
+
+/// Completes the newest waiting camera frame, if any. Returns whether there was one.
+fn stream_once(
+    s: &mut Stream,
+    limits: &Limits,
+    backend: &mut dyn Backend,
+    scratch: &mut Scratch,
+) -> bool {
+    let mut newest = None;
+    loop {
+        match s.frames.receive() {
+            Ok(Some(sample)) => newest = Some(sample),
+            Ok(None) => break,
+            Err(e) => {
+                warn!("frame receive failed: {e:?}");
+                break;
+            }
+        }
+    }
+    let Some(sample) = newest else {
+        return false;
+    };
+    let received_at = Instant::now();
+    let h = *sample.user_header();
+    if let Some(last) = s.last_seq {
+        if h.frame_seq > last + 1 {
+            s.frames_dropped += h.frame_seq - last - 1;
+        }
+    }
+    s.last_seq = Some(h.frame_seq);
+    let span = info_span!("frame", topic = %s.topic, seq = h.frame_seq);
+    let _enter = span.enter();
+    let mut outcome = handle(
+        &h,
+        sample.payload(),
+        limits,
+        backend,
+        scratch,
+        received_at.elapsed(),
+        Vec::new,
+    );
+    drop(sample);
+    let published = s
+        .completed
+        .loan_slice_uninit(outcome.payload_len())
+        .map_err(|e| format!("loan: {e:?}"))
+        .and_then(|mut out| {
+            outcome.write(out.payload_mut());
+            outcome.finish_timings();
+            *out.user_header_mut() = outcome.header;
+            // SAFETY: `Outcome::write` initialised every byte of the payload.
+            let out = unsafe { out.assume_init() };
+            out.send().map_err(|e| format!("send: {e:?}"))
+        });
+    match published {
+        Ok(_) => {
+            s.frames_completed += 1;
+            let _ = s.completed_ready.notify();
+        }
+        Err(e) => warn!("could not publish completed frame: {e}"),
+    }
+    true
+}
+
+fn status_json(
+    config: &DaemonConfig,
+    backend: &str,
+    connected_clients: usize,
+    started: Instant,
+    c: &Counters,
+    stream: Option<&Stream>,
+) -> Vec<u8> {
+    let status = DaemonStatus {
+        protocol_version: PROTOCOL_VERSION,
+        pid: std::process::id(),
+        backend: backend.to_string(),
+        service: config.service.clone(),
+        uptime_s: started.elapsed().as_secs_f64(),
+        max_clients: config.max_clients,
+        connected_clients,
+        requests_served: c.served,
+        requests_rejected: c.rejected,
+        requests_dropped: c.dropped,
+        stream_topic: stream.map(|s| s.topic.clone()),
+        stream_frames_completed: stream.map_or(0, |s| s.frames_completed),
+        stream_frames_dropped: stream.map_or(0, |s| s.frames_dropped),
+    };
+    serde_json::to_vec(&status).unwrap_or_default()
+}

@@ -1,0 +1,15 @@
+//! didsee: depth completion for transparent and shiny objects, served over iceoryx2.
+//!
+//! - [`fill`]: classical hole filling (the `fill` backend and the model's preprocessing);
+//! - [`backend`]: the trait the daemon drives, with the classical backends;
+//! - [`daemon`]: the iceoryx2 server loop;
+//! - [`geometry`]: pinhole back-projection;
+//! - [`output`]: the files `didsee complete` writes (PNG mm, NPY metres, PLY, JSON);
+//! - [`sample`]: the built-in synthetic frame the demo completes.
+
+pub mod backend;
+pub mod daemon;
+pub mod fill;
+pub mod geometry;
+pub mod output;
+pub mod sample;
