@@ -13,9 +13,12 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use iceoryx2::request_mut::RequestMut;
 use iceoryx2::response::Response;
+use tracing::debug;
 
 use crate::frame::{Completed, DaemonStatus, Frame};
-use crate::transport::{node, service_name, EventService, Ipc, RequestResponse};
+use crate::transport::{
+    cleanup_dead_daemon, node, service_name, EventService, Ipc, RequestResponse,
+};
 use crate::ClientError;
 
 type Port = RrClient<Ipc, [u8], RequestHeader, [u8], ResponseHeader>;
@@ -37,8 +40,7 @@ impl Default for ClientOptions {
     fn default() -> Self {
         Self {
             timeout: Duration::from_secs(60),
-            initial_request_bytes: RequestLayout::new(640, 480, DepthEncoding::F32Metres)
-                .total_len,
+            initial_request_bytes: RequestLayout::new(640, 480, DepthEncoding::F32Metres).total_len,
         }
     }
 }
@@ -74,7 +76,7 @@ impl Client {
             service: service.to_string(),
             options,
             conn: None,
-            next_request_id: 1,
+            next_request_id: first_request_id(),
         };
         client.connection()?;
         Ok(client)
@@ -98,15 +100,20 @@ impl Client {
     fn open(&self) -> Result<Connection, ClientError> {
         let names = ServiceNames::new(&self.service);
         let node = node("didsee-client")?;
-        // Stale services of a crashed daemon would otherwise look alive until someone cleans.
-        node.try_cleanup_dead_nodes();
-        let service = node
-            .service_builder(&service_name(&names.request_response)?)
-            .request_response::<[u8], [u8]>()
-            .request_user_header::<RequestHeader>()
-            .response_user_header::<ResponseHeader>()
-            .open()
-            .map_err(|e| self.unavailable(format!("cannot open the service ({e:?})")))?;
+        let open_service = || {
+            node.service_builder(&service_name(&names.request_response)?)
+                .request_response::<[u8], [u8]>()
+                .request_user_header::<RequestHeader>()
+                .response_user_header::<ResponseHeader>()
+                .open()
+                .map_err(|e| self.unavailable(format!("cannot open the service ({e:?})")))
+        };
+        let mut service = open_service()?;
+        // A killed daemon still looks registered until someone removes its resources.
+        if cleanup_dead_daemon(&node, &service) {
+            drop(service);
+            service = open_service()?;
+        }
         if service.dynamic_config().number_of_servers() == 0 {
             return Err(self.unavailable("the service exists but no daemon is attached"));
         }
@@ -160,7 +167,7 @@ impl Client {
     /// resources) so that the next call connects afresh.
     fn drop_connection(&mut self) {
         if let Some(conn) = self.conn.take() {
-            conn.node.try_cleanup_dead_nodes();
+            cleanup_dead_daemon(&conn.node, &conn._service);
         }
     }
 
@@ -256,6 +263,17 @@ impl Client {
         serde_json::from_slice(answer.payload())
             .map_err(|e| ClientError::Protocol(format!("status JSON: {e}")))
     }
+}
+
+/// A random starting id. iceoryx2 reuses a dead client's port slot for a new client, and a
+/// response the daemon was still computing for the dead one can then arrive at the new one;
+/// ids unique across processes let `wait` recognise and discard it.
+fn first_request_id() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u32(std::process::id());
+    // Keep clear of 0 and leave room to count up.
+    (h.finish() >> 1) | 1
 }
 
 fn rejected(h: &ResponseHeader) -> ClientError {
@@ -409,13 +427,24 @@ impl Pending<'_> {
     }
 
     fn try_receive(&self) -> Result<Option<Answer>, ClientError> {
-        match self.pending.receive() {
-            Ok(Some(response)) => Ok(Some(Answer {
-                response,
-                round_trip: self.sent_at.elapsed(),
-            })),
-            Ok(None) => Ok(None),
-            Err(e) => Err(ClientError::transport("receive", e)),
+        loop {
+            match self.pending.receive() {
+                Ok(Some(response)) if response.user_header().request_id != self.request_id => {
+                    debug!(
+                        got = response.user_header().request_id,
+                        want = self.request_id,
+                        "discarded an answer meant for another request"
+                    );
+                }
+                Ok(Some(response)) => {
+                    return Ok(Some(Answer {
+                        response,
+                        round_trip: self.sent_at.elapsed(),
+                    }))
+                }
+                Ok(None) => return Ok(None),
+                Err(e) => return Err(ClientError::transport("receive", e)),
+            }
         }
     }
 }

@@ -15,7 +15,10 @@ use crate::ClientError;
 #[derive(Debug, Clone, Copy)]
 pub enum DepthInput<'a> {
     /// u16 units x `scale_m_per_unit` metres, 0 = missing (RealSense z16, ROS 16UC1).
-    U16 { units: &'a [u16], scale_m_per_unit: f32 },
+    U16 {
+        units: &'a [u16],
+        scale_m_per_unit: f32,
+    },
     /// f32 metres, NaN/0 = missing (ROS 32FC1).
     F32Metres(&'a [f32]),
 }
@@ -191,7 +194,10 @@ impl<'a> Frame<'a> {
             DepthInput::U16 { units, .. } => bytemuck::cast_slice(units),
             DepthInput::F32Metres(m) => bytemuck::cast_slice(m),
         };
-        write_bytes(&mut out[l.color_offset..l.color_offset + l.color_len], self.color);
+        write_bytes(
+            &mut out[l.color_offset..l.color_offset + l.color_len],
+            self.color,
+        );
         for b in &mut out[l.color_len..l.depth_offset] {
             b.write(0);
         }

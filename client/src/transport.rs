@@ -5,19 +5,19 @@
 //! whichever side comes first, so their settings live here, once.
 
 use didsee_proto::{RequestHeader, ResponseHeader, StreamNames};
+use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 
 use crate::ClientError;
 
 pub type Ipc = ipc::Service;
-pub type RequestResponse =
-    iceoryx2::service::port_factory::request_response::PortFactory<
-        Ipc,
-        [u8],
-        RequestHeader,
-        [u8],
-        ResponseHeader,
-    >;
+pub type RequestResponse = iceoryx2::service::port_factory::request_response::PortFactory<
+    Ipc,
+    [u8],
+    RequestHeader,
+    [u8],
+    ResponseHeader,
+>;
 pub type EventService = iceoryx2::service::port_factory::event::PortFactory<Ipc>;
 pub type FramesService =
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], RequestHeader>;
@@ -29,9 +29,35 @@ pub const STREAM_MAX_NODES: usize = 32;
 /// Most subscribers of the completed frames.
 pub const STREAM_MAX_SUBSCRIBERS: usize = 16;
 
+/// Removes what a killed daemon left behind (the stale resources of dead nodes that hold the
+/// server of `service`), so that the next open finds no daemon instead of a ghost that never
+/// answers. Returns whether anything was removed.
+pub fn cleanup_dead_daemon(node: &Node<Ipc>, service: &RequestResponse) -> bool {
+    let mut server_nodes = Vec::new();
+    service.dynamic_config().list_servers(|d| {
+        server_nodes.push(d.node_id);
+        CallbackProgression::Continue
+    });
+    if server_nodes.is_empty() {
+        return false;
+    }
+    let mut cleaned = false;
+    let _ = Node::<Ipc>::list(node.config(), |state| {
+        if let NodeState::Dead(view) = state {
+            if server_nodes.contains(view.id()) {
+                cleaned |= view.try_remove_stale_resources().is_ok();
+            }
+        }
+        CallbackProgression::Continue
+    });
+    cleaned
+}
+
 pub fn service_name(name: &str) -> Result<ServiceName, ClientError> {
     ServiceName::new(name).map_err(|e| {
-        ClientError::InvalidFrame(format!("service name '{name}' is not valid for iceoryx2: {e:?}"))
+        ClientError::InvalidFrame(format!(
+            "service name '{name}' is not valid for iceoryx2: {e:?}"
+        ))
     })
 }
 

@@ -111,7 +111,10 @@ mod tests {
     fn presets_have_the_paper_ranges() {
         assert_eq!(
             DepthRangePreset::TransCg.range(),
-            Some(DepthRange { min_m: 0.3, max_m: 1.5 })
+            Some(DepthRange {
+                min_m: 0.3,
+                max_m: 1.5
+            })
         );
         assert_eq!(DepthRangePreset::Dreds.range().map(|r| r.max_m), Some(3.5));
         assert_eq!(DepthRangePreset::Std.range().map(|r| r.min_m), Some(0.2));

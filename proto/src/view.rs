@@ -23,7 +23,10 @@ fn cast<T: Pod>(bytes: &[u8]) -> Cow<'_, [T]> {
 /// Raw depth as sent.
 #[derive(Debug, Clone)]
 pub enum DepthView<'a> {
-    U16 { units: Cow<'a, [u16]>, scale_m_per_unit: f32 },
+    U16 {
+        units: Cow<'a, [u16]>,
+        scale_m_per_unit: f32,
+    },
     F32Metres(Cow<'a, [f32]>),
 }
 

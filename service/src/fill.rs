@@ -242,7 +242,11 @@ mod tests {
         for y in 3..7 {
             for x in 6..14 {
                 let want = if x >= 10 { 1.5 } else { 0.5 };
-                assert!((d[y * w + x] - want).abs() < 0.01, "({x},{y}) = {}", d[y * w + x]);
+                assert!(
+                    (d[y * w + x] - want).abs() < 0.01,
+                    "({x},{y}) = {}",
+                    d[y * w + x]
+                );
             }
         }
     }
@@ -250,10 +254,16 @@ mod tests {
     #[test]
     fn empty_or_full_images_are_left_alone() {
         let mut d = vec![f32::NAN; 4];
-        assert_eq!(fill_missing_depth(&mut d, &grey(2, 2), 2, 2, FillMethod::Nearest), 0);
+        assert_eq!(
+            fill_missing_depth(&mut d, &grey(2, 2), 2, 2, FillMethod::Nearest),
+            0
+        );
         assert!(d.iter().all(|v| v.is_nan()));
         let mut d = vec![1.0; 4];
-        assert_eq!(fill_missing_depth(&mut d, &grey(2, 2), 2, 2, FillMethod::Nearest), 0);
+        assert_eq!(
+            fill_missing_depth(&mut d, &grey(2, 2), 2, 2, FillMethod::Nearest),
+            0
+        );
     }
 
     #[test]

@@ -27,7 +27,11 @@ impl PinholeIntrinsics {
     /// Point in metres, x right, y down, z forward (optical frame, REP 103 `_optical`).
     #[inline]
     pub fn back_project(&self, u: f32, v: f32, z_m: f32) -> Vec3 {
-        Vec3::new((u - self.cx) * z_m / self.fx, (v - self.cy) * z_m / self.fy, z_m)
+        Vec3::new(
+            (u - self.cx) * z_m / self.fx,
+            (v - self.cy) * z_m / self.fy,
+            z_m,
+        )
     }
 
     /// Organised cloud: `out[3 * i..3 * i + 3]` is pixel i's point, NaN where depth is NaN.

@@ -27,7 +27,9 @@ pub fn read_rgb(path: &Path) -> Result<(u32, u32, Vec<u8>)> {
 
 /// Reads a 16-bit single-channel PNG (units) or a float32 .npy (metres), with its size.
 pub fn read_depth(path: &Path) -> Result<(u32, u32, DepthFile)> {
-    let is_npy = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("npy"));
+    let is_npy = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("npy"));
     if is_npy {
         let bytes = std::fs::read(path)
             .with_context(|| format!("--depth {}: cannot read", path.display()))?;
@@ -99,14 +101,41 @@ pub fn turbo(x: f32) -> [u8; 3] {
         (v.clamp(0.0, 1.0) * 255.0).round() as u8
     };
     [
-        poly([0.135_721_38, 4.615_392_6, -42.660_324, 132.131_08, -152.942_4, 59.286_38]),
-        poly([0.091_402_61, 2.194_188_4, 4.842_966_6, -14.185_033, 4.277_298_6, 2.829_566]),
-        poly([0.106_673_3, 12.641_946, -60.582_05, 110.362_77, -89.903_11, 27.348_25]),
+        poly([
+            0.135_721_38,
+            4.615_392_6,
+            -42.660_324,
+            132.131_08,
+            -152.942_4,
+            59.286_38,
+        ]),
+        poly([
+            0.091_402_61,
+            2.194_188_4,
+            4.842_966_6,
+            -14.185_033,
+            4.277_298_6,
+            2.829_566,
+        ]),
+        poly([
+            0.106_673_3,
+            12.641_946,
+            -60.582_05,
+            110.362_77,
+            -89.903_11,
+            27.348_25,
+        ]),
     ]
 }
 
 /// Colourised depth: near = blue, far = red over [min_m, max_m]; no depth = black.
-pub fn depth_color_image(depth_m: &[f32], width: u32, height: u32, min_m: f32, max_m: f32) -> Vec<u8> {
+pub fn depth_color_image(
+    depth_m: &[f32],
+    width: u32,
+    height: u32,
+    min_m: f32,
+    max_m: f32,
+) -> Vec<u8> {
     let span = (max_m - min_m).max(1e-6);
     let mut out = Vec::with_capacity((width * height * 3) as usize);
     for &d in depth_m {
@@ -143,9 +172,8 @@ pub fn write_ply(path: &Path, points_m: &[f32], rgb: &[u8]) -> Result<usize> {
     let valid: Vec<usize> = (0..points_m.len() / 3)
         .filter(|&i| points_m[3 * i + 2].is_finite())
         .collect();
-    let mut f = BufWriter::new(
-        File::create(path).with_context(|| format!("creating {}", path.display()))?,
-    );
+    let mut f =
+        BufWriter::new(File::create(path).with_context(|| format!("creating {}", path.display()))?);
     write!(
         f,
         "ply\nformat binary_little_endian 1.0\ncomment didsee completed depth, metres, x right y down z forward\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n",
@@ -173,13 +201,17 @@ mod tests {
         write_depth_png_mm(&png, &depth, 2, 2).unwrap();
         let (w, h, d) = read_depth(&png).unwrap();
         assert_eq!((w, h), (2, 2));
-        let DepthFile::U16(mm) = d else { panic!("u16 expected") };
+        let DepthFile::U16(mm) = d else {
+            panic!("u16 expected")
+        };
         assert_eq!(mm, vec![500, 0, 1235, 65535]);
         let npy = dir.path().join("d.npy");
         write_depth_npy(&npy, &depth, 2, 2).unwrap();
         let (w, h, d) = read_depth(&npy).unwrap();
         assert_eq!((w, h), (2, 2));
-        let DepthFile::F32Metres(m) = d else { panic!("f32 expected") };
+        let DepthFile::F32Metres(m) = d else {
+            panic!("f32 expected")
+        };
         assert_eq!(m[0], 0.5);
         assert!(m[1].is_nan());
     }
@@ -191,7 +223,11 @@ mod tests {
         let pts = [0.0, 0.0, 1.0, f32::NAN, f32::NAN, f32::NAN];
         assert_eq!(write_ply(&p, &pts, &[1, 2, 3, 4, 5, 6]).unwrap(), 1);
         let bytes = std::fs::read(&p).unwrap();
-        let header_end = bytes.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
+        let header_end = bytes
+            .windows(11)
+            .position(|w| w == b"end_header\n")
+            .unwrap()
+            + 11;
         assert_eq!(bytes.len() - header_end, 15);
         assert!(String::from_utf8_lossy(&bytes[..header_end]).contains("element vertex 1"));
     }

@@ -59,7 +59,11 @@ pub fn tabletop(width: u32, height: u32) -> SampleFrame {
                     c = [245, 245, 250];
                 }
                 // Active stereo on glass: mostly holes, otherwise the table behind it.
-                sensor = if (x / 6 + y / 5) % 3 == 0 { Some(t) } else { None };
+                sensor = if (x / 6 + y / 5) % 3 == 0 {
+                    Some(t)
+                } else {
+                    None
+                };
             }
             gt[i] = d;
             rgb[3 * i..3 * i + 3].copy_from_slice(&c);

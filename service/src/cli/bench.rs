@@ -59,7 +59,14 @@ fn percentile(sorted: &[Duration], p: f64) -> f64 {
     sorted[i].as_secs_f64() * 1e6
 }
 
-fn row(case: &'static str, clients: usize, w: u32, h: u32, mut lat: Vec<Duration>, wall: Duration) -> Row {
+fn row(
+    case: &'static str,
+    clients: usize,
+    w: u32,
+    h: u32,
+    mut lat: Vec<Duration>,
+    wall: Duration,
+) -> Row {
     lat.sort();
     Row {
         case,
@@ -76,7 +83,13 @@ fn frame_data(w: u32, h: u32) -> (Vec<u8>, Vec<u16>) {
     let n = (w * h) as usize;
     let rgb = (0..n * 3).map(|i| (i % 251) as u8).collect();
     let depth = (0..n)
-        .map(|i| if i % 17 == 0 { 0 } else { 500 + (i % 1000) as u16 })
+        .map(|i| {
+            if i % 17 == 0 {
+                0
+            } else {
+                500 + (i % 1000) as u16
+            }
+        })
         .collect();
     (rgb, depth)
 }
@@ -135,7 +148,10 @@ fn iceoryx_round_trips(service: &str, clients: usize, w: u32, h: u32, n: usize) 
         .collect();
     let mut lat = Vec::new();
     for hnd in handles {
-        lat.extend(hnd.join().map_err(|_| anyhow::anyhow!("client thread panicked"))??);
+        lat.extend(
+            hnd.join()
+                .map_err(|_| anyhow::anyhow!("client thread panicked"))??,
+        );
     }
     Ok(row("iceoryx2 daemon", clients, w, h, lat, t.elapsed()))
 }
@@ -156,14 +172,24 @@ fn in_process_floor(w: u32, h: u32, n: usize) -> Row {
         let t = Instant::now();
         frame.write_payload(&mut request);
         // SAFETY: `write_payload` initialised every byte.
-        let req: &[u8] = unsafe { &*(request.as_slice() as *const [MaybeUninit<u8>] as *const [u8]) };
+        let req: &[u8] =
+            unsafe { &*(request.as_slice() as *const [MaybeUninit<u8>] as *const [u8]) };
         let header = frame.header();
-        let mut outcome = handle(&header, req, &Limits::default(), &mut backend, &mut scratch, Duration::ZERO, Vec::new);
+        let mut outcome = handle(
+            &header,
+            req,
+            &Limits::default(),
+            &mut backend,
+            &mut scratch,
+            Duration::ZERO,
+            Vec::new,
+        );
         response.resize(outcome.payload_len(), MaybeUninit::uninit());
         outcome.write(&mut response);
         outcome.finish_timings();
         // SAFETY: `Outcome::write` initialised every byte.
-        let resp: &[u8] = unsafe { &*(response.as_slice() as *const [MaybeUninit<u8>] as *const [u8]) };
+        let resp: &[u8] =
+            unsafe { &*(response.as_slice() as *const [MaybeUninit<u8>] as *const [u8]) };
         let view = ResponseView::new(&outcome.header, resp).map(|v| v.depth_m.to_vec());
         std::hint::black_box(view.ok());
         if i >= 20 {
@@ -188,12 +214,21 @@ fn uds_server(listener: UnixListener) {
                 if s.read_exact(&mut payload).is_err() {
                     return;
                 }
-                let mut outcome = handle(&header, &payload, &Limits::default(), &mut backend, &mut scratch, Duration::ZERO, Vec::new);
+                let mut outcome = handle(
+                    &header,
+                    &payload,
+                    &Limits::default(),
+                    &mut backend,
+                    &mut scratch,
+                    Duration::ZERO,
+                    Vec::new,
+                );
                 let mut out = vec![MaybeUninit::<u8>::uninit(); outcome.payload_len()];
                 outcome.write(&mut out);
                 outcome.finish_timings();
                 // SAFETY: `Outcome::write` initialised every byte.
-                let out: &[u8] = unsafe { &*(out.as_slice() as *const [MaybeUninit<u8>] as *const [u8]) };
+                let out: &[u8] =
+                    unsafe { &*(out.as_slice() as *const [MaybeUninit<u8>] as *const [u8]) };
                 let ok = s.write_all(bytemuck::bytes_of(&outcome.header)).is_ok()
                     && s.write_all(&(out.len() as u64).to_le_bytes()).is_ok()
                     && s.write_all(out).is_ok();
@@ -205,7 +240,13 @@ fn uds_server(listener: UnixListener) {
     }
 }
 
-fn uds_round_trips(path: &std::path::Path, clients: usize, w: u32, h: u32, n: usize) -> Result<Row> {
+fn uds_round_trips(
+    path: &std::path::Path,
+    clients: usize,
+    w: u32,
+    h: u32,
+    n: usize,
+) -> Result<Row> {
     let t = Instant::now();
     let handles: Vec<_> = (0..clients)
         .map(|_| {
@@ -223,7 +264,8 @@ fn uds_round_trips(path: &std::path::Path, clients: usize, w: u32, h: u32, n: us
                     let t = Instant::now();
                     frame.write_payload(&mut req);
                     // SAFETY: `write_payload` initialised every byte.
-                    let bytes: &[u8] = unsafe { &*(req.as_slice() as *const [MaybeUninit<u8>] as *const [u8]) };
+                    let bytes: &[u8] =
+                        unsafe { &*(req.as_slice() as *const [MaybeUninit<u8>] as *const [u8]) };
                     s.write_all(bytemuck::bytes_of(&frame.header()))?;
                     s.write_all(&(bytes.len() as u64).to_le_bytes())?;
                     s.write_all(bytes)?;
@@ -244,20 +286,31 @@ fn uds_round_trips(path: &std::path::Path, clients: usize, w: u32, h: u32, n: us
         .collect();
     let mut lat = Vec::new();
     for hnd in handles {
-        lat.extend(hnd.join().map_err(|_| anyhow::anyhow!("client thread panicked"))??);
+        lat.extend(
+            hnd.join()
+                .map_err(|_| anyhow::anyhow!("client thread panicked"))??,
+        );
     }
     Ok(row("unix socket", clients, w, h, lat, t.elapsed()))
 }
 
 fn transport(a: TransportArgs) -> Result<()> {
-    let clients = if a.clients.is_empty() { vec![1, 4] } else { a.clients.clone() };
+    let clients = if a.clients.is_empty() {
+        vec![1, 4]
+    } else {
+        a.clients.clone()
+    };
     if a.width.len() != a.height.len() {
         bail!("--width and --height must be given the same number of times");
     }
     let sizes: Vec<(u32, u32)> = if a.width.is_empty() {
         vec![(640, 480), (1280, 720)]
     } else {
-        a.width.iter().copied().zip(a.height.iter().copied()).collect()
+        a.width
+            .iter()
+            .copied()
+            .zip(a.height.iter().copied())
+            .collect()
     };
     let max_clients = clients.iter().copied().max().unwrap_or(1);
     let service = format!("didsee/bench-{}", std::process::id());

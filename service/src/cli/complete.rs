@@ -49,8 +49,9 @@ fn parse_floats<const N: usize>(flag: &str, s: &str) -> Result<[f32; N]> {
         .map(|p| p.trim().parse::<f32>())
         .collect::<Result<_, _>>()
         .with_context(|| format!("{flag} '{s}': expected {N} comma-separated numbers"))?;
-    v.try_into()
-        .map_err(|v: Vec<f32>| anyhow::anyhow!("{flag} '{s}': expected {N} numbers, got {}", v.len()))
+    v.try_into().map_err(|v: Vec<f32>| {
+        anyhow::anyhow!("{flag} '{s}': expected {N} numbers, got {}", v.len())
+    })
 }
 
 pub fn run(a: CompleteArgs) -> Result<()> {
@@ -84,7 +85,10 @@ pub fn run(a: CompleteArgs) -> Result<()> {
         frame = frame.with_semantic();
     }
     if !(a.timeout.is_finite() && a.timeout > 0.0) {
-        bail!("--timeout {}: must be a positive number of seconds", a.timeout);
+        bail!(
+            "--timeout {}: must be a positive number of seconds",
+            a.timeout
+        );
     }
     let options = ClientOptions {
         timeout: Duration::from_secs_f64(a.timeout),
@@ -138,7 +142,10 @@ pub fn write_outputs(out: &Path, done: &Completed, rgb: &[u8]) -> Result<()> {
             "round_trip": done.round_trip.as_micros() as u64,
         },
     });
-    std::fs::write(out.join("summary.json"), serde_json::to_vec_pretty(&summary)?)
-        .with_context(|| format!("writing {}", out.join("summary.json").display()))?;
+    std::fs::write(
+        out.join("summary.json"),
+        serde_json::to_vec_pretty(&summary)?,
+    )
+    .with_context(|| format!("writing {}", out.join("summary.json").display()))?;
     Ok(())
 }

@@ -30,7 +30,12 @@ pub fn run(out: &Path, backend: &str) -> Result<()> {
     write_rgb_png(&rgb_path, s.rgb.clone(), s.width, s.height)?;
     let raw_m: Vec<f32> = s.raw_depth_mm.iter().map(|&d| d as f32 / 1000.0).collect();
     write_depth_png_mm(&depth_path, &raw_m, s.width, s.height)?;
-    write_depth_png_mm(&input.join("depth_gt_mm.png"), &s.gt_depth_m, s.width, s.height)?;
+    write_depth_png_mm(
+        &input.join("depth_gt_mm.png"),
+        &s.gt_depth_m,
+        s.width,
+        s.height,
+    )?;
 
     let service = format!("didsee/demo-{}", std::process::id());
     println!("starting daemon (backend {backend}) on service '{service}'");
@@ -57,7 +62,10 @@ pub fn run(out: &Path, backend: &str) -> Result<()> {
     let [fx, fy, cx, cy] = s.intrinsics;
     let k = format!("{fx},{fy},{cx},{cy}");
     let result = out.join("completed");
-    println!("completing {} from a separate client process", rgb_path.display());
+    println!(
+        "completing {} from a separate client process",
+        rgb_path.display()
+    );
     let status = Command::new(&exe)
         .args(["complete", "--rgb"])
         .arg(&rgb_path)
@@ -73,6 +81,9 @@ pub fn run(out: &Path, backend: &str) -> Result<()> {
     let summary = std::fs::read_to_string(result.join("summary.json"))?;
     println!("{summary}");
     println!("inputs:  {}", input.display());
-    println!("outputs: {} (depth.png mm, depth.npy m, depth_color.png, points.ply, summary.json)", result.display());
+    println!(
+        "outputs: {} (depth.png mm, depth.npy m, depth_color.png, points.ply, summary.json)",
+        result.display()
+    );
     Ok(())
 }

@@ -13,7 +13,11 @@ use clap::{Parser, Subcommand};
 use didsee_proto::DEFAULT_SERVICE;
 
 #[derive(Parser, Debug)]
-#[command(name = "didsee", version, about = "Depth completion for transparent and shiny objects, served over iceoryx2 shared memory")]
+#[command(
+    name = "didsee",
+    version,
+    about = "Depth completion for transparent and shiny objects, served over iceoryx2 shared memory"
+)]
 pub struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -25,7 +25,10 @@ pub fn run(a: ServeArgs) -> Result<()> {
     let backend = by_name(&a.backend)
         .ok_or_else(|| anyhow!("--backend {}: unknown; allowed: {BACKENDS}", a.backend))?;
     if a.max_clients == 0 || a.max_clients > 256 {
-        return Err(anyhow!("--max-clients {}: must be in 1..=256", a.max_clients));
+        return Err(anyhow!(
+            "--max-clients {}: must be in 1..=256",
+            a.max_clients
+        ));
     }
     let config = DaemonConfig {
         service: a.service,

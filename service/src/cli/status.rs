@@ -4,10 +4,16 @@ use didsee_client::Client;
 pub fn run(service: &str) -> Result<()> {
     let mut client = Client::connect(service)?;
     let s = client.status()?;
-    println!("daemon up on '{}' (pid {}, protocol v{})", s.service, s.pid, s.protocol_version);
+    println!(
+        "daemon up on '{}' (pid {}, protocol v{})",
+        s.service, s.pid, s.protocol_version
+    );
     println!("backend:          {}", s.backend);
     println!("uptime:           {:.1} s", s.uptime_s);
-    println!("clients:          {} connected (max {})", s.connected_clients, s.max_clients);
+    println!(
+        "clients:          {} connected (max {})",
+        s.connected_clients, s.max_clients
+    );
     println!(
         "requests:         {} served, {} rejected, {} dropped (client gone)",
         s.requests_served, s.requests_rejected, s.requests_dropped

@@ -12,10 +12,13 @@ pub mod shm;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use didsee_client::transport::{open_stream, service_name, Ipc};
+use didsee_client::transport::{open_stream, service_name, Ipc, RequestResponse};
 use didsee_client::DaemonStatus;
-use didsee_proto::{Limits, RequestHeader, ResponseHeader, ResponseLayout, ServiceNames, PROTOCOL_VERSION};
+use didsee_proto::{
+    Limits, RequestHeader, ResponseHeader, ResponseLayout, ServiceNames, PROTOCOL_VERSION,
+};
 use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::identifiers::UniqueClientId;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -270,23 +273,31 @@ pub fn serve(
         if let Some(l) = &frames_ready {
             let _ = l.try_wait(|_| {});
         }
-        if last_housekeeping.elapsed() >= config.housekeeping {
-            last_housekeeping = Instant::now();
-            node.try_cleanup_dead_nodes();
-            let gone = queue.retain(|q| q.request.is_connected());
-            if gone > 0 {
-                counters.dropped += gone as u64;
-                info!(gone, "dropped queued requests of clients that disconnected");
-            }
-        }
         loop {
+            // Between requests, so no request is being computed when a dead client's slot is
+            // freed; its queued requests go before new ones are drained into the queue.
+            if last_housekeeping.elapsed() >= config.housekeeping {
+                last_housekeeping = Instant::now();
+                node.try_cleanup_dead_nodes();
+                let mut gone = Vec::new();
+                queue.retain_or_take(|q| client_alive(&service, &q.request), &mut gone);
+                if !gone.is_empty() {
+                    counters.dropped += gone.len() as u64;
+                    info!(
+                        gone = gone.len(),
+                        "dropped queued requests of clients that disconnected"
+                    );
+                    gone.into_iter().for_each(|q| retire(&service, q.request));
+                }
+            }
             drain(&server, &mut queue);
             let mut worked = false;
             if let Some(q) = queue.pop() {
                 worked = true;
-                if !q.request.is_connected() {
+                if !client_alive(&service, &q.request) {
                     counters.dropped += 1;
                     debug!("client gone before its request ran: dropped");
+                    retire(&service, q.request);
                     continue;
                 }
                 let h = *q.request.user_header();
@@ -310,6 +321,12 @@ pub fn serve(
                         )
                     },
                 );
+                if !client_alive(&service, &q.request) {
+                    counters.dropped += 1;
+                    debug!("client left while its request ran: answer dropped");
+                    retire(&service, q.request);
+                    continue;
+                }
                 if outcome.header.status == 0 {
                     counters.served += 1;
                 } else {
@@ -319,6 +336,7 @@ pub fn serve(
                     warn!("could not answer request {}: {e}", h.request_id);
                 }
                 notify_client(&reply, h.reply_listener());
+                retire(&service, q.request);
             }
             if let Some(s) = stream.as_mut() {
                 worked |= stream_once(s, &config.limits, backend.as_mut(), &mut scratch);
@@ -336,7 +354,10 @@ pub fn serve(
     Ok(())
 }
 
-fn drain(server: &Server<Ipc, [u8], RequestHeader, [u8], ResponseHeader>, queue: &mut FairQueue<Queued>) {
+fn drain(
+    server: &Server<Ipc, [u8], RequestHeader, [u8], ResponseHeader>,
+    queue: &mut FairQueue<Queued>,
+) {
     loop {
         match server.receive() {
             Ok(Some(request)) => {
@@ -355,6 +376,41 @@ fn drain(server: &Server<Ipc, [u8], RequestHeader, [u8], ResponseHeader>, queue:
                 break;
             }
         }
+    }
+}
+
+/// Whether `origin` still has a client port on the service.
+fn listed(service: &RequestResponse, origin: UniqueClientId) -> bool {
+    let mut found = false;
+    service.dynamic_config().list_clients(|d| {
+        found = d.client_id == origin;
+        if found {
+            CallbackProgression::Stop
+        } else {
+            CallbackProgression::Continue
+        }
+    });
+    found
+}
+
+/// Whether the process that sent `request` is still there. `ActiveRequest::is_connected` alone
+/// cannot tell: iceoryx2 gives a dead client's connection slot to the next new client (service
+/// open cleans dead nodes), whose first request carries the same internal id, so a stale
+/// request then looks connected and answering it would reach the newcomer.
+fn client_alive(service: &RequestResponse, request: &Request) -> bool {
+    listed(service, request.origin()) && request.is_connected()
+}
+
+/// Lets go of a request. Dropping a request whose client is gone would close the channel state
+/// (and release the chunk) of whichever client now holds its slot, so such a request is leaked
+/// instead: a few bytes of bookkeeping per crashed client; the chunk lives in the dead client's
+/// segment, which dead-node cleanup removes.
+fn retire(service: &RequestResponse, request: Request) {
+    if listed(service, request.origin()) {
+        drop(request);
+    } else {
+        debug!("request of a vanished client released without closing its slot");
+        std::mem::forget(request);
     }
 }
 

@@ -33,16 +33,20 @@ impl<T> FairQueue<T> {
         item
     }
 
-    /// Removes the items `keep` rejects, returning how many went.
-    pub fn retain(&mut self, mut keep: impl FnMut(&T) -> bool) -> usize {
-        let mut removed = 0;
+    /// Moves the items `keep` rejects into `taken`, in queue order per client.
+    pub fn retain_or_take(&mut self, mut keep: impl FnMut(&T) -> bool, taken: &mut Vec<T>) {
         for (_, q) in &mut self.clients {
-            let before = q.len();
-            q.retain(&mut keep);
-            removed += before - q.len();
+            let mut kept = VecDeque::with_capacity(q.len());
+            for item in q.drain(..) {
+                if keep(&item) {
+                    kept.push_back(item);
+                } else {
+                    taken.push(item);
+                }
+            }
+            *q = kept;
         }
         self.clients.retain(|(_, q)| !q.is_empty());
-        removed
     }
 
     #[cfg(test)]
@@ -78,12 +82,14 @@ mod tests {
     }
 
     #[test]
-    fn retain_drops_items_and_empty_clients() {
+    fn retain_or_take_moves_items_and_drops_empty_clients() {
         let mut q = FairQueue::default();
         q.push(1, 10);
         q.push(2, 20);
         q.push(2, 21);
-        assert_eq!(q.retain(|&x| x != 10 && x != 20), 2);
+        let mut taken = Vec::new();
+        q.retain_or_take(|&x| x != 10 && x != 20, &mut taken);
+        assert_eq!(taken, vec![10, 20]);
         assert_eq!(q.len(), 1);
         assert_eq!(q.pop(), Some(21));
         assert_eq!(q.pop(), None);

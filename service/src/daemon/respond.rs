@@ -203,8 +203,16 @@ pub fn handle(
     let layout = ResponseLayout::new(w, ht, has_class, points.is_some());
     let mut header = base_header(h);
     header.sections = ResponseSections::DEPTH
-        | if has_class { ResponseSections::CLASS_MAP } else { 0 }
-        | if points.is_some() { ResponseSections::POINTS } else { 0 };
+        | if has_class {
+            ResponseSections::CLASS_MAP
+        } else {
+            0
+        }
+        | if points.is_some() {
+            ResponseSections::POINTS
+        } else {
+            0
+        };
     header.num_classes = if has_class { output.num_classes } else { 0 };
     if let Some(r) = output.range {
         header.range_min_m = r.min_m;

@@ -1,0 +1,236 @@
+//! The daemon under real client processes: concurrency, crashes, garbage, restarts, streaming.
+
+mod common;
+
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use common::*;
+use nix::sys::signal::Signal;
+
+#[test]
+fn four_clients_fifty_requests_each_nothing_lost_nothing_crossed() {
+    let service = unique_service("four-clients");
+    let _daemon = start_daemon(&service, &[]);
+    let clients: Vec<Proc> = (0..4)
+        .map(|seed| {
+            Proc::spawn(loadgen(&[
+                "roundtrip",
+                "--service",
+                &service,
+                "--seed",
+                &seed.to_string(),
+                "--requests",
+                "50",
+                "--width",
+                &(64 + 8 * seed).to_string(),
+                "--height",
+                "48",
+            ]))
+        })
+        .collect();
+    for mut c in clients {
+        let status = c
+            .wait_exit(Duration::from_secs(120))
+            .expect("client finished");
+        let rest = c.rest();
+        assert!(status.success(), "client failed: {rest:?}");
+        assert!(rest.iter().any(|l| l == "ok 50"), "{rest:?}");
+    }
+    let (up, text) = status(&service);
+    assert!(up, "{text}");
+    assert!(text.contains("200 served"), "{text}");
+}
+
+#[test]
+fn killed_client_with_request_in_flight_does_not_hurt_others() {
+    let service = unique_service("killed-client");
+    let daemon = start_daemon(&service, &[]);
+    let victim = Proc::spawn(loadgen(&[
+        "send-and-hang",
+        "--service",
+        &service,
+        "--width",
+        "2048",
+        "--height",
+        "2048",
+    ]));
+    victim.expect_line("sent", Duration::from_secs(30));
+    victim.signal(Signal::SIGKILL);
+    drop(victim);
+    // The others and a brand-new client are served.
+    for seed in 10..13 {
+        run_ok(loadgen(&[
+            "roundtrip",
+            "--service",
+            &service,
+            "--seed",
+            &seed.to_string(),
+            "--requests",
+            "5",
+        ]));
+    }
+    let (up, text) = status(&service);
+    assert!(up, "{text}");
+    drop(daemon);
+}
+
+#[test]
+fn malformed_requests_are_answered_with_errors_and_the_daemon_keeps_serving() {
+    let service = unique_service("malformed");
+    let _daemon = start_daemon(&service, &[]);
+    let out = run_ok(loadgen(&["malformed", "--service", &service]));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("malformed ok"), "{text}");
+    assert!(
+        text.contains("case nan fx: Some(InvalidIntrinsics) fx: NaN"),
+        "{text}"
+    );
+    assert!(text.contains("case unknown colour: Some(InvalidEncoding) color_encoding: 42 is not one of 1 (rgb8), 2 (bgr8)"), "{text}");
+    run_ok(loadgen(&[
+        "roundtrip",
+        "--service",
+        &service,
+        "--requests",
+        "3",
+    ]));
+    let (_, text) = status(&service);
+    assert!(text.contains("16 rejected"), "{text}");
+}
+
+#[test]
+fn second_daemon_on_the_same_service_is_refused() {
+    let service = unique_service("second-daemon");
+    let _first = start_daemon(&service, &[]);
+    let out = Command::new(didsee_bin())
+        .args(["serve", "--service", &service])
+        .output()
+        .expect("second daemon");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("another didsee daemon is already serving"),
+        "{err}"
+    );
+    // The first one is unaffected.
+    run_ok(loadgen(&[
+        "roundtrip",
+        "--service",
+        &service,
+        "--requests",
+        "2",
+    ]));
+}
+
+#[test]
+fn no_daemon_gives_a_clear_error() {
+    let service = unique_service("no-daemon");
+    let (up, text) = status(&service);
+    assert!(!up);
+    assert!(text.contains("no didsee daemon is serving"), "{text}");
+}
+
+#[test]
+fn daemon_killed_and_restarted_client_sees_an_error_then_works_again() {
+    let service = unique_service("restart");
+    let mut daemon = start_daemon(&service, &[]);
+    let client = Proc::spawn(loadgen(&[
+        "survive",
+        "--service",
+        &service,
+        "--duration",
+        "25",
+        "--timeout-ms",
+        "800",
+    ]));
+    client.expect_line("ok", Duration::from_secs(20));
+    daemon.signal(Signal::SIGKILL);
+    let _ = daemon.wait_exit(Duration::from_secs(5));
+    let err = client.expect_line("error:", Duration::from_secs(10));
+    assert!(
+        err.contains("no didsee daemon is serving") || err.contains("did not answer within"),
+        "{err}"
+    );
+    let _daemon2 = start_daemon(&service, &[]);
+    let t = Instant::now();
+    client.expect_line("ok", Duration::from_secs(15));
+    eprintln!("client recovered {:?} after the restart", t.elapsed());
+}
+
+#[test]
+fn sigterm_shuts_the_daemon_down_cleanly() {
+    let service = unique_service("sigterm");
+    let mut daemon = start_daemon(&service, &[]);
+    run_ok(loadgen(&[
+        "roundtrip",
+        "--service",
+        &service,
+        "--requests",
+        "2",
+    ]));
+    daemon.signal(Signal::SIGTERM);
+    let status = daemon.wait_exit(Duration::from_secs(10)).expect("exited");
+    assert!(status.success(), "{status}");
+    // The name is free again: a new daemon starts at once.
+    let _again = start_daemon(&service, &[]);
+}
+
+#[test]
+fn camera_faster_than_backend_two_subscribers_see_newest_untorn_frames() {
+    let service = unique_service("stream");
+    let topic = format!("{service}/camera");
+    let _daemon = start_daemon(&service, &["--stream", &topic]);
+    let subs: Vec<Proc> = (0..2)
+        .map(|_| Proc::spawn(loadgen(&["subscribe", "--topic", &topic, "--idle-s", "4"])))
+        .collect();
+    for s in &subs {
+        s.expect_line("subscribed", Duration::from_secs(10));
+    }
+    // 1280x720 colour-guided fill takes several ms per frame; the camera publishes at 500 Hz.
+    let count = 600u64;
+    let camera = run_ok(loadgen(&[
+        "camera",
+        "--topic",
+        &topic,
+        "--width",
+        "1280",
+        "--height",
+        "720",
+        "--rate-hz",
+        "500",
+        "--count",
+        &count.to_string(),
+    ]));
+    assert!(String::from_utf8_lossy(&camera.stdout).contains("published 600"));
+    for mut s in subs {
+        let _ = s.wait_exit(Duration::from_secs(30));
+        let rest = s.rest();
+        let seen: Vec<u64> = rest
+            .iter()
+            .find_map(|l| l.strip_prefix("seen "))
+            .map(|l| l.split(' ').filter_map(|x| x.parse().ok()).collect())
+            .unwrap_or_default();
+        assert!(rest.iter().any(|l| l == "torn 0"), "{rest:?}");
+        assert!(seen.len() >= 2, "too few frames seen: {seen:?}");
+        assert!(
+            seen.windows(2).all(|w| w[0] < w[1]),
+            "frames out of order: {seen:?}"
+        );
+        assert!(
+            (seen.len() as u64) < count,
+            "backend was not slower than the camera"
+        );
+        // Newest frame wins: the last completed frame is one of the last published.
+        let last = *seen.last().unwrap_or(&0);
+        assert!(last + 20 >= count, "last completed frame {last} of {count}");
+    }
+    let (_, text) = status(&service);
+    let dropped: u64 = text
+        .lines()
+        .find(|l| l.contains("frames completed"))
+        .and_then(|l| l.split(", ").nth(1))
+        .and_then(|l| l.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or(0);
+    assert!(dropped > 0, "status shows no dropped frames: {text}");
+}
