@@ -25,18 +25,32 @@ pub struct BackendInput<'a> {
     pub want_semantic: bool,
 }
 
-/// A backend's answer.
+/// A backend's answer. The daemon reuses one across requests (no allocation on the hot path),
+/// so a backend overwrites every field it uses: `clear()` first, then fill.
 #[derive(Debug, Clone, Default)]
 pub struct BackendOutput {
+    /// Completed depth in metres, `width * height` values.
     pub depth_m: Vec<f32>,
-    /// Class per pixel when asked for and the backend predicts one.
-    pub class_map: Option<Vec<u8>>,
+    /// Class per pixel; empty when the backend predicts none (or it was not asked for).
+    pub class_map: Vec<u8>,
     pub num_classes: u32,
     /// The range the backend worked in, if any.
     pub range: Option<DepthRange>,
     /// Time spent preparing model inputs (inside the backend).
     pub preprocess: Duration,
     pub model: Duration,
+}
+
+impl BackendOutput {
+    /// Resets to "nothing predicted", keeping the buffers' capacity.
+    pub fn clear(&mut self) {
+        self.depth_m.clear();
+        self.class_map.clear();
+        self.num_classes = 0;
+        self.range = None;
+        self.preprocess = Duration::ZERO;
+        self.model = Duration::ZERO;
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -48,7 +62,12 @@ pub enum BackendError {
 pub trait Backend {
     /// Name shown by `didsee status`.
     fn name(&self) -> &str;
-    fn complete(&mut self, input: &BackendInput<'_>) -> Result<BackendOutput, BackendError>;
+    /// Completes `input` into `out` (already cleared by the caller).
+    fn complete(
+        &mut self,
+        input: &BackendInput<'_>,
+        out: &mut BackendOutput,
+    ) -> Result<(), BackendError>;
 }
 
 /// Returns the raw depth unchanged: measures the transport alone.
@@ -59,12 +78,14 @@ impl Backend for NoopBackend {
     fn name(&self) -> &str {
         "noop"
     }
-    fn complete(&mut self, input: &BackendInput<'_>) -> Result<BackendOutput, BackendError> {
-        Ok(BackendOutput {
-            depth_m: input.depth_m.to_vec(),
-            range: input.range,
-            ..Default::default()
-        })
+    fn complete(
+        &mut self,
+        input: &BackendInput<'_>,
+        out: &mut BackendOutput,
+    ) -> Result<(), BackendError> {
+        out.depth_m.extend_from_slice(input.depth_m);
+        out.range = input.range;
+        Ok(())
     }
 }
 
@@ -86,22 +107,23 @@ impl Backend for FillBackend {
     fn name(&self) -> &str {
         "fill"
     }
-    fn complete(&mut self, input: &BackendInput<'_>) -> Result<BackendOutput, BackendError> {
+    fn complete(
+        &mut self,
+        input: &BackendInput<'_>,
+        out: &mut BackendOutput,
+    ) -> Result<(), BackendError> {
         let t = Instant::now();
-        let mut depth_m = input.depth_m.to_vec();
+        out.depth_m.extend_from_slice(input.depth_m);
         fill_missing_depth(
-            &mut depth_m,
+            &mut out.depth_m,
             input.color,
             input.width,
             input.height,
             self.method,
         );
-        Ok(BackendOutput {
-            depth_m,
-            range: input.range,
-            model: t.elapsed(),
-            ..Default::default()
-        })
+        out.range = input.range;
+        out.model = t.elapsed();
+        Ok(())
     }
 }
 

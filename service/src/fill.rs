@@ -26,14 +26,25 @@ impl FillMethod {
 
 const NONE: u32 = u32::MAX;
 
-/// Converts the raw depth to metres (NaN = missing), treating values outside `range` as
-/// missing (a sensor that reports 6 m over a tabletop is wrong there, not far away).
+/// Converts the raw depth to metres (NaN = missing: 0, negative, NaN, inf), treating values
+/// outside `range` as missing (a sensor that reports 6 m over a tabletop is wrong there, not
+/// far away).
 pub fn depth_to_metres(depth: &DepthView<'_>, range: Option<DepthRange>, out: &mut Vec<f32>) {
+    // One tight loop per encoding (no per-pixel match) so the compiler vectorises it: this
+    // runs on every request, over data that has just crossed cores.
+    let (lo, hi) = range.map_or((f32::MIN_POSITIVE, f32::INFINITY), |r| {
+        (r.min_m.max(f32::MIN_POSITIVE), r.max_m)
+    });
+    let keep = |d: f32| if d >= lo && d <= hi { d } else { f32::NAN };
     out.clear();
-    out.extend((0..depth.len()).map(|i| match depth.metres(i) {
-        Some(d) if range.is_none_or(|r| r.contains(d)) => d,
-        _ => f32::NAN,
-    }));
+    match depth {
+        DepthView::U16 {
+            units,
+            scale_m_per_unit,
+        } => out.extend(units.iter().map(|&u| keep(u as f32 * scale_m_per_unit))),
+        // NaN and +-inf fail the comparisons and become NaN.
+        DepthView::F32Metres(m) => out.extend(m.iter().map(|&d| keep(d))),
+    }
 }
 
 /// Fills the NaN pixels of `depth_m` (row-major `width` x `height`) in place; `color` is
@@ -276,7 +287,15 @@ mod tests {
         let mut out = Vec::new();
         depth_to_metres(&view, DepthRange::new(0.3, 1.5).ok(), &mut out);
         assert!(out[0].is_nan() && out[2].is_nan());
-        assert_eq!(out[1], 0.5);
-        assert_eq!(out[3], 0.9);
+        assert_eq!(out[1], 500.0 * 0.001f32);
+        assert_eq!(out[3], 900.0 * 0.001f32);
+        depth_to_metres(&view, None, &mut out);
+        assert!(out[0].is_nan());
+        assert_eq!(out[2], 2.0);
+        let m = [0.0f32, -1.0, f32::NAN, f32::INFINITY, 0.25];
+        let view = DepthView::F32Metres(m[..].into());
+        depth_to_metres(&view, None, &mut out);
+        assert!(out[..4].iter().all(|d| d.is_nan()));
+        assert_eq!(out[4], 0.25);
     }
 }

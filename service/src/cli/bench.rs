@@ -49,6 +49,8 @@ struct Row {
     p50_us: f64,
     p99_us: f64,
     per_s: f64,
+    /// Daemon-side time (preprocess + model + postprocess) p50, for the iceoryx2 rows.
+    daemon_p50_us: Option<f64>,
 }
 
 fn percentile(sorted: &[Duration], p: f64) -> f64 {
@@ -75,6 +77,7 @@ fn row(
         p50_us: percentile(&lat, 0.5),
         p99_us: percentile(&lat, 0.99),
         per_s: lat.len() as f64 / wall.as_secs_f64(),
+        daemon_p50_us: None,
     }
 }
 
@@ -128,36 +131,61 @@ fn iceoryx_round_trips(service: &str, clients: usize, w: u32, h: u32, n: usize) 
     let handles: Vec<_> = (0..clients)
         .map(|_| {
             let service = service.to_string();
-            std::thread::spawn(move || -> Result<Vec<Duration>> {
+            std::thread::spawn(move || -> Result<(Vec<Duration>, Vec<Duration>)> {
                 let (rgb, depth) = frame_data(w, h);
                 let frame = Frame::realsense(w, h, &rgb, &depth, 0.001);
                 let mut client = Client::connect(&service)?;
-                for _ in 0..20 {
-                    client.complete(&frame)?;
-                }
                 let mut lat = Vec::with_capacity(n);
-                for _ in 0..n {
+                let mut work = Vec::with_capacity(n);
+                for i in 0..n + 20 {
                     let t = Instant::now();
-                    let done = client.complete(&frame)?;
-                    lat.push(t.elapsed());
-                    std::hint::black_box(done);
+                    let answer = client.send_frame(&frame)?.wait()?;
+                    std::hint::black_box(checksum(&answer.view()?.depth_m));
+                    let t_us = answer.header().timings;
+                    drop(answer);
+                    if i >= 20 {
+                        lat.push(t.elapsed());
+                        work.push(Duration::from_micros(
+                            (t_us.preprocess_us + t_us.model_us + t_us.postprocess_us) as u64,
+                        ));
+                    }
                 }
-                Ok(lat)
+                Ok((lat, work))
             })
         })
         .collect();
     let mut lat = Vec::new();
+    let mut work = Vec::new();
     for hnd in handles {
-        lat.extend(
-            hnd.join()
-                .map_err(|_| anyhow::anyhow!("client thread panicked"))??,
-        );
+        let (l, wk) = hnd
+            .join()
+            .map_err(|_| anyhow::anyhow!("client thread panicked"))??;
+        lat.extend(l);
+        work.extend(wk);
     }
-    Ok(row("iceoryx2 daemon", clients, w, h, lat, t.elapsed()))
+    work.sort();
+    let mut r = row("iceoryx2 daemon", clients, w, h, lat, t.elapsed());
+    r.daemon_p50_us = Some(percentile(&work, 0.5));
+    Ok(r)
 }
 
-/// The request's bytes written, processed by the same code the daemon runs, the answer copied
-/// out: everything but the transport.
+/// # Safety
+/// Every byte of `buf` must be initialised.
+unsafe fn assume_init(buf: &[MaybeUninit<u8>]) -> &[u8] {
+    // SAFETY: MaybeUninit<u8> has u8's layout; the caller vouches for initialisation.
+    unsafe { &*(buf as *const [MaybeUninit<u8>] as *const [u8]) }
+}
+
+/// Reads every value of the answer, as a caller would.
+fn checksum(depth_m: &[f32]) -> u32 {
+    // Integer adds of the bit patterns: a full read at memory speed, no float latency chain.
+    bytemuck::cast_slice::<f32, u32>(depth_m)
+        .iter()
+        .fold(0u32, |a, &b| a.wrapping_add(b))
+}
+
+/// The request's bytes written, processed by the same code the daemon runs, the answer written
+/// and read: everything but the transport.
 fn in_process_floor(w: u32, h: u32, n: usize) -> Row {
     let (rgb, depth) = frame_data(w, h);
     let frame = Frame::realsense(w, h, &rgb, &depth, 0.001);
@@ -171,9 +199,8 @@ fn in_process_floor(w: u32, h: u32, n: usize) -> Row {
     for i in 0..n + 20 {
         let t = Instant::now();
         frame.write_payload(&mut request);
-        // SAFETY: `write_payload` initialised every byte.
-        let req: &[u8] =
-            unsafe { &*(request.as_slice() as *const [MaybeUninit<u8>] as *const [u8]) };
+        // SAFETY: the buffer was fully written just above.
+        let req: &[u8] = unsafe { assume_init(request.as_slice()) };
         let header = frame.header();
         let mut outcome = handle(
             &header,
@@ -185,13 +212,12 @@ fn in_process_floor(w: u32, h: u32, n: usize) -> Row {
             Vec::new,
         );
         response.resize(outcome.payload_len(), MaybeUninit::uninit());
-        outcome.write(&mut response);
+        outcome.write(&scratch, &mut response);
         outcome.finish_timings();
-        // SAFETY: `Outcome::write` initialised every byte.
-        let resp: &[u8] =
-            unsafe { &*(response.as_slice() as *const [MaybeUninit<u8>] as *const [u8]) };
-        let view = ResponseView::new(&outcome.header, resp).map(|v| v.depth_m.to_vec());
-        std::hint::black_box(view.ok());
+        // SAFETY: the buffer was fully written just above.
+        let resp: &[u8] = unsafe { assume_init(response.as_slice()) };
+        let sum = ResponseView::new(&outcome.header, resp).map(|v| checksum(&v.depth_m));
+        std::hint::black_box(sum.ok());
         if i >= 20 {
             lat.push(t.elapsed());
         }
@@ -208,6 +234,7 @@ fn uds_server(listener: UnixListener) {
             let mut payload = Vec::new();
             let mut hdr = [0u8; size_of::<RequestHeader>()];
             let mut len = [0u8; 8];
+            let mut out = Vec::new();
             while s.read_exact(&mut hdr).is_ok() && s.read_exact(&mut len).is_ok() {
                 let header: RequestHeader = bytemuck::pod_read_unaligned(&hdr);
                 payload.resize(u64::from_le_bytes(len) as usize, 0);
@@ -223,12 +250,11 @@ fn uds_server(listener: UnixListener) {
                     Duration::ZERO,
                     Vec::new,
                 );
-                let mut out = vec![MaybeUninit::<u8>::uninit(); outcome.payload_len()];
-                outcome.write(&mut out);
+                out.resize(outcome.payload_len(), MaybeUninit::<u8>::uninit());
+                outcome.write(&scratch, &mut out);
                 outcome.finish_timings();
-                // SAFETY: `Outcome::write` initialised every byte.
-                let out: &[u8] =
-                    unsafe { &*(out.as_slice() as *const [MaybeUninit<u8>] as *const [u8]) };
+                // SAFETY: the buffer was fully written just above.
+                let out: &[u8] = unsafe { assume_init(out.as_slice()) };
                 let ok = s.write_all(bytemuck::bytes_of(&outcome.header)).is_ok()
                     && s.write_all(&(out.len() as u64).to_le_bytes()).is_ok()
                     && s.write_all(out).is_ok();
@@ -263,9 +289,8 @@ fn uds_round_trips(
                 for i in 0..n + 20 {
                     let t = Instant::now();
                     frame.write_payload(&mut req);
-                    // SAFETY: `write_payload` initialised every byte.
-                    let bytes: &[u8] =
-                        unsafe { &*(req.as_slice() as *const [MaybeUninit<u8>] as *const [u8]) };
+                    // SAFETY: the buffer was fully written just above.
+                    let bytes: &[u8] = unsafe { assume_init(req.as_slice()) };
                     s.write_all(bytemuck::bytes_of(&frame.header()))?;
                     s.write_all(&(bytes.len() as u64).to_le_bytes())?;
                     s.write_all(bytes)?;
@@ -274,8 +299,8 @@ fn uds_round_trips(
                     resp.resize(u64::from_le_bytes(len) as usize, 0);
                     s.read_exact(&mut resp)?;
                     let h: ResponseHeader = bytemuck::pod_read_unaligned(&rhdr);
-                    let depth = ResponseView::new(&h, &resp).map(|v| v.depth_m.to_vec());
-                    std::hint::black_box(depth.ok());
+                    let sum = ResponseView::new(&h, &resp).map(|v| checksum(&v.depth_m));
+                    std::hint::black_box(sum.ok());
                     if i >= 20 {
                         lat.push(t.elapsed());
                     }
@@ -324,19 +349,34 @@ fn transport(a: TransportArgs) -> Result<()> {
 
     let mut rows = Vec::new();
     for &(w, h) in &sizes {
-        rows.push(in_process_floor(w, h, a.requests));
+        let n = a.requests;
+        let floor = std::thread::spawn(move || {
+            in_process_floor(w, h, n);
+            in_process_floor(w, h, n)
+        });
+        rows.push(
+            floor
+                .join()
+                .map_err(|_| anyhow::anyhow!("floor thread panicked"))?,
+        );
         for &c in &clients {
             rows.push(iceoryx_round_trips(&service, c, w, h, a.requests)?);
             rows.push(uds_round_trips(&sock, c, w, h, a.requests)?);
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
-    println!("| transport | clients | frame | p50 (us) | p99 (us) | aggregate req/s |");
-    println!("|---|---|---|---|---|---|");
+    println!("| transport | clients | frame | p50 (us) | p99 (us) | aggregate req/s | daemon work p50 (us) |");
+    println!("|---|---|---|---|---|---|---|");
     for r in &rows {
         println!(
-            "| {} | {} | {} | {:.0} | {:.0} | {:.0} |",
-            r.case, r.clients, r.size, r.p50_us, r.p99_us, r.per_s
+            "| {} | {} | {} | {:.0} | {:.0} | {:.0} | {} |",
+            r.case,
+            r.clients,
+            r.size,
+            r.p50_us,
+            r.p99_us,
+            r.per_s,
+            r.daemon_p50_us.map_or("-".into(), |d| format!("{d:.0}"))
         );
     }
     Ok(())

@@ -262,8 +262,19 @@ pub fn serve(
     let mut scratch = Scratch::default();
     let mut last_housekeeping = Instant::now();
 
+    // `busy`: the last turn did work, so look for more without sleeping (the zero-timeout
+    // poll still notices SIGINT/SIGTERM under constant load).
+    let mut busy = false;
     loop {
-        match waitset.wait_and_process_once(|_| CallbackProgression::Continue) {
+        let woke = if busy {
+            waitset.wait_and_process_once_with_timeout(
+                |_| CallbackProgression::Continue,
+                Duration::ZERO,
+            )
+        } else {
+            waitset.wait_and_process_once(|_| CallbackProgression::Continue)
+        };
+        match woke {
             Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => break,
             Ok(_) => {}
             Err(e) => return Err(ice("waitset wait")(&e)),
@@ -273,85 +284,101 @@ pub fn serve(
         if let Some(l) = &frames_ready {
             let _ = l.try_wait(|_| {});
         }
-        loop {
-            // Between requests, so no request is being computed when a dead client's slot is
-            // freed; its queued requests go before new ones are drained into the queue.
-            if last_housekeeping.elapsed() >= config.housekeeping {
-                last_housekeeping = Instant::now();
-                node.try_cleanup_dead_nodes();
-                let mut gone = Vec::new();
-                queue.retain_or_take(|q| client_alive(&service, &q.request), &mut gone);
-                if !gone.is_empty() {
-                    counters.dropped += gone.len() as u64;
-                    info!(
-                        gone = gone.len(),
-                        "dropped queued requests of clients that disconnected"
-                    );
-                    gone.into_iter().for_each(|q| retire(&service, q.request));
-                }
-            }
-            drain(&server, &mut queue);
-            let mut worked = false;
-            if let Some(q) = queue.pop() {
-                worked = true;
-                if !client_alive(&service, &q.request) {
-                    counters.dropped += 1;
-                    debug!("client gone before its request ran: dropped");
-                    retire(&service, q.request);
-                    continue;
-                }
-                let h = *q.request.user_header();
-                let span = info_span!("request", id = h.request_id, w = h.width, h = h.height);
-                let _enter = span.enter();
-                let outcome = handle(
-                    &h,
-                    q.request.payload(),
-                    &config.limits,
-                    backend.as_mut(),
-                    &mut scratch,
-                    q.received_at.elapsed(),
-                    || {
-                        status_json(
-                            &config,
-                            &backend_name,
-                            service.dynamic_config().number_of_clients(),
-                            started,
-                            &counters,
-                            stream.as_ref(),
-                        )
-                    },
+        // Between requests, so no request is being computed when a dead client's slot is
+        // freed; its queued requests go before new ones are drained into the queue.
+        if last_housekeeping.elapsed() >= config.housekeeping {
+            last_housekeeping = Instant::now();
+            node.try_cleanup_dead_nodes();
+            let mut gone = Vec::new();
+            queue.retain_or_take(|q| client_alive(&service, &q.request), &mut gone);
+            if !gone.is_empty() {
+                counters.dropped += gone.len() as u64;
+                info!(
+                    gone = gone.len(),
+                    "dropped queued requests of clients that disconnected"
                 );
-                if !client_alive(&service, &q.request) {
-                    counters.dropped += 1;
-                    debug!("client left while its request ran: answer dropped");
-                    retire(&service, q.request);
-                    continue;
-                }
-                if outcome.header.status == 0 {
-                    counters.served += 1;
-                } else {
-                    counters.rejected += 1;
-                }
-                if let Err(e) = respond_to(&q.request, outcome) {
-                    warn!("could not answer request {}: {e}", h.request_id);
-                }
-                notify_client(&reply, h.reply_listener());
-                retire(&service, q.request);
+                gone.into_iter().for_each(|q| retire(&service, q.request));
             }
-            if let Some(s) = stream.as_mut() {
-                worked |= stream_once(s, &config.limits, backend.as_mut(), &mut scratch);
-            }
-            if !worked {
-                break;
-            }
-            if node.wait(Duration::ZERO).is_err() {
-                info!("termination requested");
-                return Ok(());
-            }
+        }
+        drain(&server, &mut queue);
+        busy = false;
+        if let Some(q) = queue.pop() {
+            busy = true;
+            let status = |counters: &Counters| {
+                status_json(
+                    &config,
+                    &backend_name,
+                    service.dynamic_config().number_of_clients(),
+                    started,
+                    counters,
+                    stream.as_ref(),
+                )
+            };
+            serve_one(
+                q,
+                &service,
+                &reply,
+                &config.limits,
+                backend.as_mut(),
+                &mut scratch,
+                &mut counters,
+                status,
+            );
+        }
+        if let Some(s) = stream.as_mut() {
+            busy |= stream_once(s, &config.limits, backend.as_mut(), &mut scratch);
         }
     }
     info!(served = counters.served, "shutting down");
     Ok(())
+}
+
+/// Runs one queued request and answers it, unless its client has gone.
+#[allow(clippy::too_many_arguments)]
+fn serve_one(
+    q: Queued,
+    service: &RequestResponse,
+    reply: &Notifier<Ipc>,
+    limits: &Limits,
+    backend: &mut dyn Backend,
+    scratch: &mut Scratch,
+    counters: &mut Counters,
+    status: impl FnOnce(&Counters) -> Vec<u8>,
+) {
+    if !client_alive(service, &q.request) {
+        counters.dropped += 1;
+        debug!("client gone before its request ran: dropped");
+        retire(service, q.request);
+        return;
+    }
+    let h = *q.request.user_header();
+    let span = info_span!("request", id = h.request_id, w = h.width, h = h.height);
+    let _enter = span.enter();
+    let outcome = handle(
+        &h,
+        q.request.payload(),
+        limits,
+        backend,
+        scratch,
+        q.received_at.elapsed(),
+        || status(counters),
+    );
+    if !client_alive(service, &q.request) {
+        counters.dropped += 1;
+        debug!("client left while its request ran: answer dropped");
+        retire(service, q.request);
+        return;
+    }
+    if outcome.header.status == 0 {
+        counters.served += 1;
+    } else {
+        counters.rejected += 1;
+    }
+    if let Err(e) = respond_to(&q.request, outcome, scratch) {
+        warn!("could not answer request {}: {e}", h.request_id);
+    }
+    notify_client(reply, h.reply_listener());
+    retire(service, q.request);
 }
 
 fn drain(
@@ -414,11 +441,11 @@ fn retire(service: &RequestResponse, request: Request) {
     }
 }
 
-fn respond_to(request: &Request, mut outcome: Outcome) -> Result<(), String> {
+fn respond_to(request: &Request, mut outcome: Outcome, scratch: &Scratch) -> Result<(), String> {
     let mut response = request
         .loan_slice_uninit(outcome.payload_len())
         .map_err(|e| format!("loan: {e:?}"))?;
-    outcome.write(response.payload_mut());
+    outcome.write(scratch, response.payload_mut());
     outcome.finish_timings();
     *response.user_header_mut() = outcome.header;
     // SAFETY: `Outcome::write` initialised every byte of the payload.
@@ -487,7 +514,7 @@ fn stream_once(
         .loan_slice_uninit(outcome.payload_len())
         .map_err(|e| format!("loan: {e:?}"))
         .and_then(|mut out| {
-            outcome.write(out.payload_mut());
+            outcome.write(scratch, out.payload_mut());
             outcome.finish_timings();
             *out.user_header_mut() = outcome.header;
             // SAFETY: `Outcome::write` initialised every byte of the payload.

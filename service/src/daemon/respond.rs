@@ -14,22 +14,27 @@ use crate::backend::{Backend, BackendInput, BackendOutput};
 use crate::fill::depth_to_metres;
 use crate::geometry::PinholeIntrinsics;
 
-/// A computed answer waiting to be written into shared memory.
+/// Buffers reused across requests so the hot path does not allocate.
+#[derive(Default)]
+pub struct Scratch {
+    depth_in_m: Vec<f32>,
+    output: BackendOutput,
+    points_m: Vec<f32>,
+}
+
+/// A computed answer waiting to be written into shared memory (its frame data is in the
+/// `Scratch` that `handle` filled).
 pub struct Outcome {
     pub header: ResponseHeader,
     pub body: Body,
-    /// Started when postprocessing began; the daemon stops it after writing the payload.
+    /// Started when postprocessing began; `finish_timings` stops it after the payload is written.
     pub postprocess_started: Instant,
 }
 
 pub enum Body {
     Empty,
     Json(Vec<u8>),
-    Frame {
-        layout: ResponseLayout,
-        output: BackendOutput,
-        points: Option<Vec<f32>>,
-    },
+    Frame(ResponseLayout),
 }
 
 impl Outcome {
@@ -37,35 +42,34 @@ impl Outcome {
         match &self.body {
             Body::Empty => 0,
             Body::Json(j) => j.len(),
-            Body::Frame { layout, .. } => layout.total_len,
+            Body::Frame(layout) => layout.total_len,
         }
     }
 
     /// Initialises every byte of `out` (`payload_len()` long), padding included.
-    pub fn write(&self, out: &mut [MaybeUninit<u8>]) {
+    pub fn write(&self, scratch: &Scratch, out: &mut [MaybeUninit<u8>]) {
         match &self.body {
             Body::Empty => {}
             Body::Json(j) => write_bytes(out, j),
-            Body::Frame {
-                layout,
-                output,
-                points,
-            } => {
-                for b in out.iter_mut() {
-                    // Padding only in practice; sections overwrite the rest below.
-                    b.write(0);
-                }
+            Body::Frame(layout) => {
                 write_bytes(
                     &mut out[..layout.depth_len],
-                    bytemuck::cast_slice(&output.depth_m),
+                    bytemuck::cast_slice(&scratch.output.depth_m),
                 );
-                if let (Some(off), Some(c)) = (layout.class_offset, &output.class_map) {
-                    write_bytes(&mut out[off..off + layout.class_len], c);
+                let mut end = layout.depth_len;
+                if let Some(off) = layout.class_offset {
+                    zero(&mut out[end..off]);
+                    write_bytes(
+                        &mut out[off..off + layout.class_len],
+                        &scratch.output.class_map,
+                    );
+                    end = off + layout.class_len;
                 }
-                if let (Some(off), Some(p)) = (layout.points_offset, points) {
+                if let Some(off) = layout.points_offset {
+                    zero(&mut out[end..off]);
                     write_bytes(
                         &mut out[off..off + layout.points_len],
-                        bytemuck::cast_slice(p),
+                        bytemuck::cast_slice(&scratch.points_m),
                     );
                 }
             }
@@ -77,10 +81,16 @@ impl Outcome {
     }
 }
 
+fn zero(out: &mut [MaybeUninit<u8>]) {
+    for b in out {
+        b.write(0);
+    }
+}
+
 fn write_bytes(dst: &mut [MaybeUninit<u8>], src: &[u8]) {
     assert_eq!(dst.len(), src.len());
     // SAFETY: MaybeUninit<u8> has u8's layout; equal lengths were asserted; no overlap (the
-    // destination is a fresh shared-memory loan).
+    // destination is a fresh shared-memory loan or a buffer of the caller's).
     unsafe {
         core::ptr::copy_nonoverlapping(src.as_ptr(), dst.as_mut_ptr().cast::<u8>(), src.len());
     }
@@ -111,12 +121,6 @@ pub fn error_outcome(h: &RequestHeader, e: &ProtocolError) -> Outcome {
         body: Body::Empty,
         postprocess_started: Instant::now(),
     }
-}
-
-/// Scratch buffers reused across requests so the hot path does not allocate the input copy.
-#[derive(Default)]
-pub struct Scratch {
-    depth_m: Vec<f32>,
 }
 
 /// Validates and runs one request. `status_json` produces the status payload on demand.
@@ -150,7 +154,7 @@ pub fn handle(
         Ok(v) => v,
         Err(e) => return error_outcome(h, &e),
     };
-    depth_to_metres(&view.depth, valid.range, &mut scratch.depth_m);
+    depth_to_metres(&view.depth, valid.range, &mut scratch.depth_in_m);
     let preprocess = t0.elapsed();
     let (w, ht) = (valid.layout.width, valid.layout.height);
     let input = BackendInput {
@@ -158,24 +162,23 @@ pub fn handle(
         height: ht,
         color: view.color,
         color_encoding: valid.color_encoding,
-        depth_m: &scratch.depth_m,
+        depth_m: &scratch.depth_in_m,
         range: valid.range,
         want_semantic: valid.want_semantic,
     };
+    let out = &mut scratch.output;
+    out.clear();
     let t1 = Instant::now();
-    let result = backend.complete(&input);
+    let result = backend.complete(&input, out);
     let model_wall = t1.elapsed();
-    let mut output = match result {
-        Ok(o) => o,
-        Err(e) => {
-            return error_outcome(
-                h,
-                &ProtocolError::new(Status::BackendError, format!("backend: {e}")),
-            )
-        }
-    };
+    if let Err(e) = result {
+        return error_outcome(
+            h,
+            &ProtocolError::new(Status::BackendError, format!("backend: {e}")),
+        );
+    }
     let postprocess_started = Instant::now();
-    if output.depth_m.len() != w * ht {
+    if out.depth_m.len() != w * ht {
         return error_outcome(
             h,
             &ProtocolError::new(
@@ -183,24 +186,18 @@ pub fn handle(
                 format!(
                     "backend {} returned {} depth pixels for {w}x{ht}",
                     backend.name(),
-                    output.depth_m.len()
+                    out.depth_m.len()
                 ),
             ),
         );
     }
-    if !valid.want_semantic {
-        output.class_map = None;
+    let has_class = valid.want_semantic && out.class_map.len() == w * ht;
+    let want_points = valid.want_points && valid.intrinsics.is_some();
+    if let Some(k) = valid.intrinsics.filter(|_| want_points) {
+        scratch.points_m.resize(w * ht * 3, 0.0);
+        PinholeIntrinsics::from(k).organised_cloud(&out.depth_m, w, &mut scratch.points_m);
     }
-    let points = valid.intrinsics.filter(|_| valid.want_points).map(|k| {
-        let mut p = vec![0f32; w * ht * 3];
-        PinholeIntrinsics::from(k).organised_cloud(&output.depth_m, w, &mut p);
-        p
-    });
-    let has_class = output.class_map.as_ref().is_some_and(|c| c.len() == w * ht);
-    if !has_class {
-        output.class_map = None;
-    }
-    let layout = ResponseLayout::new(w, ht, has_class, points.is_some());
+    let layout = ResponseLayout::new(w, ht, has_class, want_points);
     let mut header = base_header(h);
     header.sections = ResponseSections::DEPTH
         | if has_class {
@@ -208,23 +205,23 @@ pub fn handle(
         } else {
             0
         }
-        | if points.is_some() {
+        | if want_points {
             ResponseSections::POINTS
         } else {
             0
         };
-    header.num_classes = if has_class { output.num_classes } else { 0 };
-    if let Some(r) = output.range {
+    header.num_classes = if has_class { out.num_classes } else { 0 };
+    if let Some(r) = out.range {
         header.range_min_m = r.min_m;
         header.range_max_m = r.max_m;
     }
-    let model = if output.model.is_zero() {
+    let model = if out.model.is_zero() {
         model_wall
     } else {
-        output.model
+        out.model
     };
     header.timings.queue_wait_us = micros(queue_wait);
-    header.timings.preprocess_us = micros(preprocess + output.preprocess);
+    header.timings.preprocess_us = micros(preprocess + out.preprocess);
     header.timings.model_us = micros(model);
     debug!(
         request_id = h.request_id,
@@ -237,11 +234,7 @@ pub fn handle(
     );
     Outcome {
         header,
-        body: Body::Frame {
-            layout,
-            output,
-            points,
-        },
+        body: Body::Frame(layout),
         postprocess_started,
     }
 }
