@@ -32,7 +32,7 @@ const NONE: u32 = u32::MAX;
 pub fn depth_to_metres(depth: &DepthView<'_>, range: Option<DepthRange>, out: &mut Vec<f32>) {
     // One tight loop per encoding (no per-pixel match) so the compiler vectorises it: this
     // runs on every request, over data that has just crossed cores.
-    let (lo, hi) = range.map_or((f32::MIN_POSITIVE, f32::INFINITY), |r| {
+    let (lo, hi) = range.map_or((f32::MIN_POSITIVE, f32::MAX), |r| {
         (r.min_m.max(f32::MIN_POSITIVE), r.max_m)
     });
     let keep = |d: f32| if d >= lo && d <= hi { d } else { f32::NAN };
