@@ -6,7 +6,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use didsee_service::output::{write_depth_png_mm, write_rgb_png};
+use didsee_service::output::{read_depth, write_depth_png_mm, write_rgb_png, DepthFile};
 use didsee_service::sample::tabletop;
 
 /// Kills the daemon child on every exit path.
@@ -18,6 +18,28 @@ impl Drop for ChildGuard {
         let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
         let _ = self.0.wait();
     }
+}
+
+/// How far raw and completed depth are from the sample's ground truth, in millimetres.
+fn report_against_ground_truth(result: &Path, raw_mm: &[u16], gt_m: &[f32]) -> Result<()> {
+    let (_, _, completed) = read_depth(&result.join("depth.npy"))?;
+    let DepthFile::F32Metres(done) = completed else {
+        bail!("depth.npy is not float32 metres");
+    };
+    let mae_mm = |pred: &dyn Fn(usize) -> Option<f32>| {
+        let (sum, n) = (0..gt_m.len())
+            .filter_map(|i| pred(i).map(|p| (p - gt_m[i]).abs()))
+            .fold((0.0f64, 0usize), |(s, n), e| (s + e as f64, n + 1));
+        (1000.0 * sum / n.max(1) as f64, n)
+    };
+    let (raw_mae, raw_n) = mae_mm(&|i| (raw_mm[i] > 0).then(|| raw_mm[i] as f32 / 1000.0));
+    let (done_mae, done_n) = mae_mm(&|i| done[i].is_finite().then_some(done[i]));
+    println!(
+        "vs ground truth: raw depth covers {:.1}% of pixels, MAE {raw_mae:.1} mm; completed covers {:.1}%, MAE {done_mae:.1} mm",
+        100.0 * raw_n as f64 / gt_m.len() as f64,
+        100.0 * done_n as f64 / gt_m.len() as f64,
+    );
+    Ok(())
 }
 
 pub fn run(out: &Path, backend: &str) -> Result<()> {
@@ -80,6 +102,7 @@ pub fn run(out: &Path, backend: &str) -> Result<()> {
     }
     let summary = std::fs::read_to_string(result.join("summary.json"))?;
     println!("{summary}");
+    report_against_ground_truth(&result, &s.raw_depth_mm, &s.gt_depth_m)?;
     println!("inputs:  {}", input.display());
     println!(
         "outputs: {} (depth.png mm, depth.npy m, depth_color.png, points.ply, summary.json)",
