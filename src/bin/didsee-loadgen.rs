@@ -59,6 +59,18 @@ enum Mode {
         #[arg(long, default_value_t = 1000)]
         timeout_ms: u64,
     },
+    /// Times round trips (frame written into shared memory, answer read in place) and prints a
+    /// markdown row `| rust | p50 | p99 |` in microseconds.
+    Latency {
+        #[arg(long)]
+        service: String,
+        #[arg(long, default_value_t = 640)]
+        width: u32,
+        #[arg(long, default_value_t = 480)]
+        height: u32,
+        #[arg(long, default_value_t = 300)]
+        requests: usize,
+    },
     /// Publishes frames whose depth encodes their sequence number.
     Camera {
         #[arg(long)]
@@ -339,6 +351,43 @@ fn survive(service: &str, duration: f64, timeout_ms: u64) -> Result<()> {
     Ok(())
 }
 
+fn latency(service: &str, w: u32, h: u32, requests: usize) -> Result<()> {
+    let n = (w * h) as usize;
+    // The same frame as python/bench_roundtrip.py.
+    let color: Vec<u8> = (0..n * 3).map(|i| (i % 251) as u8).collect();
+    let depth: Vec<u16> = (0..n)
+        .map(|i| {
+            if i % 17 == 0 {
+                0
+            } else {
+                500 + (i % 1000) as u16
+            }
+        })
+        .collect();
+    let frame = Frame::realsense(w, h, &color, &depth, 0.001);
+    let mut client = Client::connect(service)?;
+    let mut lat = Vec::with_capacity(requests);
+    for i in 0..requests + 20 {
+        let t = Instant::now();
+        let answer = client.send_frame(&frame)?.wait()?;
+        let view = answer.view()?;
+        let sum = view
+            .depth_m
+            .iter()
+            .fold(0u32, |a, d| a.wrapping_add(d.to_bits()));
+        std::hint::black_box(sum);
+        drop(view);
+        drop(answer);
+        if i >= 20 {
+            lat.push(t.elapsed());
+        }
+    }
+    lat.sort();
+    let us = |q: f64| lat[((lat.len() - 1) as f64 * q).round() as usize].as_secs_f64() * 1e6;
+    say(format!("| rust | {:.0} | {:.0} |", us(0.5), us(0.99)));
+    Ok(())
+}
+
 fn camera(topic: &str, w: u32, h: u32, rate_hz: f64, count: u64) -> Result<()> {
     let mut publisher = FramePublisher::new(topic)?;
     let color = rgb(w, h, 5);
@@ -414,5 +463,11 @@ fn main() -> Result<()> {
             count,
         } => camera(&topic, width, height, rate_hz, count),
         Mode::Subscribe { topic, idle_s } => subscribe(&topic, idle_s),
+        Mode::Latency {
+            service,
+            width,
+            height,
+            requests,
+        } => latency(&service, width, height, requests),
     }
 }

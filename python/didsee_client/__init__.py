@@ -1,0 +1,44 @@
+"""Python client of the didsee depth-completion daemon (iceoryx2 shared memory, numpy views)."""
+
+from .client import Client, Completed
+from .errors import (
+    BackendError,
+    Busy,
+    DaemonTimeout,
+    DaemonUnavailable,
+    DidseeError,
+    InvalidDepthRange,
+    InvalidDepthScale,
+    InvalidDimensions,
+    InvalidEncoding,
+    InvalidFlags,
+    InvalidIntrinsics,
+    PayloadSizeMismatch,
+    RequestRejected,
+    UnknownKind,
+    VersionMismatch,
+)
+from .helpers import depth_to_mm_u16, depth_to_point_cloud, intrinsics_from_camera_info
+
+__all__ = [
+    "Client",
+    "Completed",
+    "DidseeError",
+    "DaemonUnavailable",
+    "DaemonTimeout",
+    "RequestRejected",
+    "VersionMismatch",
+    "UnknownKind",
+    "InvalidDimensions",
+    "InvalidEncoding",
+    "PayloadSizeMismatch",
+    "InvalidIntrinsics",
+    "InvalidDepthRange",
+    "InvalidDepthScale",
+    "InvalidFlags",
+    "BackendError",
+    "Busy",
+    "depth_to_mm_u16",
+    "depth_to_point_cloud",
+    "intrinsics_from_camera_info",
+]

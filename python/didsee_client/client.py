@@ -1,0 +1,367 @@
+"""Client of the didsee daemon on the official iceoryx2 Python bindings.
+
+The frame is written straight into the loaned shared-memory request; the answer is a numpy view
+on the response in shared memory, valid until the `Completed` is released (or garbage
+collected). Pass `copy=True` to keep arrays beyond that.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import random
+import time
+from dataclasses import dataclass, field
+
+import iceoryx2 as iox2
+import numpy as np
+
+from . import protocol as p
+from .errors import DaemonTimeout, DaemonUnavailable, rejection
+
+_U8_SLICE = iox2.Slice[ctypes.c_uint8]
+
+
+def _view(address: int, nbytes: int) -> np.ndarray:
+    """A writable uint8 numpy view of `nbytes` at `address` (shared memory)."""
+    if nbytes == 0:
+        return np.zeros(0, dtype=np.uint8)
+    return np.frombuffer((ctypes.c_uint8 * nbytes).from_address(address), dtype=np.uint8)
+
+
+def _intrinsics(K) -> tuple[float, float, float, float]:
+    k = np.asarray(K, dtype=np.float64)
+    if k.shape == (3, 3):
+        return float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2])
+    if k.shape == (4,):
+        fx, fy, cx, cy = (float(v) for v in k)
+        return fx, fy, cx, cy
+    raise ValueError(
+        f"K: shape {k.shape}; pass a 3x3 camera matrix or (fx, fy, cx, cy) in pixels"
+    )
+
+
+@dataclass
+class Completed:
+    """The daemon's answer. Arrays are views on shared memory unless `copy=True` was passed."""
+
+    depth: np.ndarray
+    """H x W float32 metres, NaN where nothing could be filled."""
+    class_map: np.ndarray | None
+    """H x W uint8 (0 background, 1 diffuse, 2 transparent, 3 specular), if asked and predicted."""
+    points: np.ndarray | None
+    """N x 3 float32 metres (N = H*W, row-major; x right, y down, z forward), NaN where no depth."""
+    timings_us: dict
+    """Daemon stage timings plus the client's round trip, in microseconds."""
+    request_id: int
+    depth_range_m: tuple[float, float] | None
+    _response: object = field(default=None, repr=False)
+
+    def release(self) -> None:
+        """Returns the shared-memory answer to the daemon; views must not be used after."""
+        if self._response is not None:
+            self._response.delete()
+            self._response = None
+
+    def __enter__(self) -> "Completed":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+class Client:
+    """A connection to one didsee daemon (one per thread or process)."""
+
+    def __init__(self, service: str = p.DEFAULT_SERVICE, timeout: float = 60.0):
+        if not timeout > 0:
+            raise ValueError(f"timeout: {timeout}; must be a positive number of seconds")
+        self.service = service
+        self.timeout = float(timeout)
+        self._next_id = random.getrandbits(62) | 1
+        self._conn = None
+        iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
+        self._connect()
+
+    # -- connection ----------------------------------------------------------------------
+
+    def _unavailable(self, reason: str) -> DaemonUnavailable:
+        return DaemonUnavailable(
+            f"no didsee daemon is serving '{self.service}': {reason} "
+            f"(start one with `didsee serve --service {self.service}`)"
+        )
+
+    def _connect(self) -> None:
+        if self._conn is not None:
+            return
+        node = (
+            iox2.NodeBuilder.new()
+            .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
+            .create(iox2.ServiceType.Ipc)
+        )
+        try:
+            service = (
+                node.service_builder(iox2.ServiceName.new(self.service))
+                .request_response(_U8_SLICE, _U8_SLICE)
+                .request_header(p.RequestHeader)
+                .response_header(p.ResponseHeader)
+                .open()
+            )
+        except Exception as e:  # iceoryx2 raises its own exception types
+            raise self._unavailable(f"cannot open the service ({e!r})") from None
+        if service.dynamic_config.number_of_servers == 0:
+            raise self._unavailable("the service exists but no daemon is attached")
+        try:
+            wake = (
+                node.service_builder(iox2.ServiceName.new(self.service + "/wake"))
+                .event()
+                .open()
+            )
+            reply = (
+                node.service_builder(iox2.ServiceName.new(self.service + "/reply"))
+                .event()
+                .open()
+            )
+        except Exception as e:
+            raise self._unavailable(f"cannot open its events ({e!r})") from None
+        port = (
+            service.client_builder()
+            .initial_max_slice_len(p.request_layout(640, 480, p.DEPTH_F32_METRES)[2])
+            .allocation_strategy(iox2.AllocationStrategy.PowerOfTwo)
+            .create()
+        )
+        # The listener exists before the first request, so the daemon's wake-up is never lost.
+        listener = reply.listener_builder().create()
+        notifier = wake.notifier_builder().create()
+        self._conn = dict(
+            node=node,
+            service=service,
+            wake_service=wake,
+            reply_service=reply,
+            port=port,
+            listener=listener,
+            notifier=notifier,
+            listener_id=int(listener.id.value),
+        )
+
+    def _drop_connection(self) -> None:
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            # A daemon that was killed still looks registered until its resources are removed.
+            conn["node"].try_cleanup_dead_nodes()
+
+    def close(self) -> None:
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            for key in ("notifier", "listener", "port"):
+                conn[key].delete()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- requests ------------------------------------------------------------------------
+
+    def _send(self, header_fill, payload_len: int, write_payload):
+        """Loans, fills, sends and wakes the daemon; returns (pending, request_id, t0)."""
+        self._connect()
+        conn = self._conn
+        request_id = self._next_id
+        self._next_id += 1
+        request = conn["port"].loan_slice_uninit(payload_len)
+        h = request.user_header().contents
+        ctypes.memset(ctypes.addressof(h), 0, ctypes.sizeof(p.RequestHeader))
+        h.magic = p.MAGIC
+        h.protocol_version = p.PROTOCOL_VERSION
+        h.request_id = request_id
+        h.reply_listener_lo = conn["listener_id"] & 0xFFFF_FFFF_FFFF_FFFF
+        h.reply_listener_hi = conn["listener_id"] >> 64
+        header_fill(h)
+        write_payload(_view(request.payload_ptr, payload_len))
+        t0 = time.perf_counter()
+        pending = request.assume_init().send()
+        if pending.number_of_server_connections == 0:
+            self._drop_connection()
+            raise self._unavailable("no daemon received the request")
+        conn["notifier"].notify()
+        return pending, request_id, t0
+
+    def _wait(self, pending, request_id: int, t0: float):
+        deadline = t0 + self.timeout
+        listener = self._conn["listener"]
+        while True:
+            response = self._receive(pending, request_id)
+            if response is not None:
+                return response
+            if not pending.is_connected:
+                response = self._receive(pending, request_id)
+                if response is not None:
+                    return response
+                self._drop_connection()
+                raise self._unavailable("the daemon dropped the request without answering")
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                self._drop_connection()
+                raise DaemonTimeout(
+                    f"the daemon on '{self.service}' did not answer within {self.timeout} s"
+                )
+            listener.timed_wait(iox2.Duration.from_secs_f64(min(left, 0.2)))
+
+    @staticmethod
+    def _receive(pending, request_id: int):
+        while True:
+            response = pending.receive()
+            if response is None:
+                return None
+            if response.user_header().contents.request_id == request_id:
+                return response
+            # An answer meant for a crashed client whose slot this one took: not ours.
+            response.delete()
+
+    def complete(
+        self,
+        rgb: np.ndarray,
+        depth: np.ndarray,
+        *,
+        depth_scale: float | None = None,
+        K=None,
+        depth_range=None,
+        bgr: bool = False,
+        want_semantic: bool = False,
+        want_points: bool = False,
+        copy: bool = False,
+    ) -> Completed:
+        """Completes one frame.
+
+        rgb: H x W x 3 uint8 (RGB, or BGR with `bgr=True`).
+        depth: H x W uint16 with `depth_scale` metres per unit (RealSense: 0.001), or float32
+            metres (ROS 32FC1); 0 / NaN = missing.
+        K: 3x3 camera matrix or (fx, fy, cx, cy) in pixels; needed for `want_points`.
+        depth_range: (min_m, max_m) or a preset name: transcg, clearpose, dreds, std, auto.
+        """
+        rgb = np.asarray(rgb)
+        depth = np.asarray(depth)
+        if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise ValueError(f"rgb: {rgb.dtype} array of shape {rgb.shape}; expected H x W x 3 uint8")
+        height, width = rgb.shape[:2]
+        if depth.shape != (height, width):
+            raise ValueError(
+                f"depth: shape {depth.shape}, but rgb is {height} x {width}; depth must be aligned to colour"
+            )
+        if depth.dtype == np.uint16:
+            if depth_scale is None:
+                raise ValueError(
+                    "depth_scale: required for uint16 depth, in metres per unit "
+                    "(0.001 for millimetres / RealSense D400, 0.00025 for L515)"
+                )
+            encoding, scale = p.DEPTH_U16_SCALED, float(depth_scale)
+        elif depth.dtype == np.float32:
+            if depth_scale is not None:
+                raise ValueError(
+                    "depth_scale: float32 depth is already metres; pass depth_scale only with uint16 depth"
+                )
+            encoding, scale = p.DEPTH_F32_METRES, 0.0
+        else:
+            raise ValueError(
+                f"depth: dtype {depth.dtype}; expected uint16 (with depth_scale) or float32 metres"
+            )
+        intrinsics = _intrinsics(K) if K is not None else None
+        if want_points and intrinsics is None:
+            raise ValueError("K: required when want_points=True")
+        preset, lo, hi = 0, 0.0, 0.0
+        if isinstance(depth_range, str):
+            if depth_range.lower() not in p.RANGE_PRESETS or depth_range.lower() == "explicit":
+                names = ", ".join(k for k in p.RANGE_PRESETS if k != "explicit")
+                raise ValueError(f"depth_range: '{depth_range}' is not one of {names}, or (min_m, max_m)")
+            preset = p.RANGE_PRESETS[depth_range.lower()]
+        elif depth_range is not None:
+            lo, hi = (float(v) for v in depth_range)
+            preset = p.RANGE_PRESETS["explicit"]
+
+        depth_offset, depth_len, total = p.request_layout(width, height, encoding)
+
+        def fill(h):
+            h.kind = p.KIND_COMPLETE
+            h.width, h.height = width, height
+            h.color_encoding = p.COLOR_BGR8 if bgr else p.COLOR_RGB8
+            h.depth_encoding = encoding
+            h.depth_scale_m_per_unit = scale
+            h.range_preset, h.range_min_m, h.range_max_m = preset, lo, hi
+            if intrinsics is not None:
+                h.fx, h.fy, h.cx, h.cy = intrinsics
+                h.flags |= p.FLAG_HAS_INTRINSICS
+            if want_semantic:
+                h.flags |= p.FLAG_WANT_SEMANTIC
+            if want_points:
+                h.flags |= p.FLAG_WANT_POINTS
+
+        def write(buf: np.ndarray):
+            np.copyto(buf[: width * height * 3].reshape(height, width, 3), rgb)
+            buf[width * height * 3 : depth_offset] = 0
+            dst = buf[depth_offset : depth_offset + depth_len].view(depth.dtype).reshape(height, width)
+            np.copyto(dst, depth)
+
+        pending, request_id, t0 = self._send(fill, total, write)
+        response = self._wait(pending, request_id, t0)
+        round_trip_us = (time.perf_counter() - t0) * 1e6
+        return self._completed(response, round_trip_us, copy)
+
+    def _completed(self, response, round_trip_us: float, copy: bool) -> Completed:
+        h = response.user_header().contents
+        if h.status != 0:
+            message = h.error_message.decode("utf-8", "replace")
+            response.delete()
+            raise rejection(h.status, message)
+        w, ht = h.width, h.height
+        class_offset, points_offset, total = p.response_layout(
+            w, ht, bool(h.sections & p.SECTION_CLASS_MAP), bool(h.sections & p.SECTION_POINTS)
+        )
+        buf = _view(response.payload_ptr, total)
+        depth = buf[: w * ht * 4].view(np.float32).reshape(ht, w)
+        class_map = None if class_offset is None else buf[class_offset : class_offset + w * ht].reshape(ht, w)
+        points = (
+            None
+            if points_offset is None
+            else buf[points_offset : points_offset + w * ht * 12].view(np.float32).reshape(w * ht, 3)
+        )
+        t = h.timings
+        result = Completed(
+            depth=depth,
+            class_map=class_map,
+            points=points,
+            timings_us=dict(
+                queue_wait=t.queue_wait_us,
+                preprocess=t.preprocess_us,
+                model=t.model_us,
+                postprocess=t.postprocess_us,
+                round_trip=round_trip_us,
+            ),
+            request_id=h.request_id,
+            depth_range_m=(h.range_min_m, h.range_max_m) if h.range_max_m > h.range_min_m else None,
+            _response=response,
+        )
+        if copy:
+            result.depth = depth.copy()
+            result.class_map = None if class_map is None else class_map.copy()
+            result.points = None if points is None else points.copy()
+            result.release()
+        return result
+
+    def status(self) -> dict:
+        """The daemon's state (backend, clients, counters) as a dict."""
+
+        def fill(h):
+            h.kind = p.KIND_STATUS
+
+        pending, request_id, t0 = self._send(fill, 0, lambda buf: None)
+        response = self._wait(pending, request_id, t0)
+        h = response.user_header().contents
+        try:
+            if h.status != 0:
+                raise rejection(h.status, h.error_message.decode("utf-8", "replace"))
+            n = response.payload().len()
+            return json.loads(bytes(_view(response.payload_ptr, n)))
+        finally:
+            response.delete()

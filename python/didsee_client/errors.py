@@ -1,0 +1,52 @@
+"""Exceptions: one class per daemon status, all under DidseeError."""
+
+from .protocol import STATUS_NAMES
+
+
+class DidseeError(Exception):
+    """Base class of every didsee client error."""
+
+
+class DaemonUnavailable(DidseeError):
+    """No daemon serves the service name, or the one that did has gone."""
+
+
+class DaemonTimeout(DidseeError):
+    """The daemon did not answer within the timeout."""
+
+
+class RequestRejected(DidseeError):
+    """The daemon answered with an error status; `status` and `message` say why."""
+
+    status = -1
+
+    def __init__(self, message: str, status: int | None = None):
+        super().__init__(message)
+        if status is not None:
+            self.status = status
+        self.message = message
+
+
+def _rejected_class(name: str, code: int) -> type:
+    return type(name, (RequestRejected,), {"status": code, "__doc__": f"Status {code} ({name})."})
+
+
+REJECTIONS = {
+    code: _rejected_class(name, code) for code, name in STATUS_NAMES.items() if code != 0
+}
+VersionMismatch = REJECTIONS[1]
+UnknownKind = REJECTIONS[2]
+InvalidDimensions = REJECTIONS[3]
+InvalidEncoding = REJECTIONS[4]
+PayloadSizeMismatch = REJECTIONS[5]
+InvalidIntrinsics = REJECTIONS[6]
+InvalidDepthRange = REJECTIONS[7]
+InvalidDepthScale = REJECTIONS[8]
+InvalidFlags = REJECTIONS[9]
+BackendError = REJECTIONS[10]
+Busy = REJECTIONS[11]
+
+
+def rejection(status: int, message: str) -> RequestRejected:
+    cls = REJECTIONS.get(status, RequestRejected)
+    return cls(f"{STATUS_NAMES.get(status, status)}: {message}", status)
