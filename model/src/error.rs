@@ -1,0 +1,35 @@
+use std::path::PathBuf;
+
+/// Everything loading or running the model can fail with.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("{path}: {message}")]
+    File { path: PathBuf, message: String },
+    #[error("{file}: `{field}` = {value} is not supported; allowed: {allowed}")]
+    Unsupported {
+        file: String,
+        field: &'static str,
+        value: String,
+        allowed: &'static str,
+    },
+    #[error("{0}")]
+    Invalid(String),
+    #[error("candle: {0}")]
+    Candle(#[from] candle_core::Error),
+}
+
+pub type Result<T> = std::result::Result<T, ModelError>;
+
+pub(crate) fn unsupported(
+    file: &str,
+    field: &'static str,
+    value: impl std::fmt::Debug,
+    allowed: &'static str,
+) -> ModelError {
+    ModelError::Unsupported {
+        file: file.to_string(),
+        field,
+        value: format!("{value:?}"),
+        allowed,
+    }
+}

@@ -1,0 +1,20 @@
+//! DidSee: depth completion for transparent and specular objects with a single-step,
+//! zero-terminal-SNR Stable-Diffusion-2 UNet (arXiv 2506.21034), in candle.
+//!
+//! The model is read from a diffusers-layout folder: `unet/`, `vae/`, `scheduler/` with their
+//! `config.json` and safetensors, plus `didsee.json` and the empty-prompt embedding (see
+//! [`folder`]). Nothing about sizes is hard-coded. This crate knows nothing about daemons.
+
+pub mod attention;
+pub mod blocks;
+pub mod config;
+pub mod embeddings;
+pub mod error;
+pub mod folder;
+pub mod pipeline;
+pub mod schedule;
+pub mod unet;
+pub mod vae;
+
+pub use error::{ModelError, Result};
+pub use pipeline::{DidSee, FrameInput, FrameOutput, LoadOptions, StageTimes};

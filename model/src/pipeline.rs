@@ -1,0 +1,335 @@
+//! The DidSee inference pipeline: normalise, encode, one batched UNet call for both tasks
+//! (single step at t = T-1 by default, x0 = -v under zero terminal SNR), decode.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use candle_core::{DType, Device, Tensor};
+
+use crate::attention::SelfAttentionMode;
+use crate::config::{DidSeeConfig, SchedulerConfig, TargetInput, UNetConfig, VaeConfig};
+use crate::embeddings::TaskSwitcher;
+use crate::error::{ModelError, Result};
+use crate::folder::{read_embedding, read_json, weights};
+use crate::schedule::NoiseSchedule;
+use crate::unet::UNet;
+use crate::vae::Vae;
+
+/// One frame for the model. Depth must be hole-free (fill first: the paper's preprocessing).
+#[derive(Debug, Clone, Copy)]
+pub struct FrameInput<'a> {
+    pub width: usize,
+    pub height: usize,
+    /// H*W*3, RGB order.
+    pub rgb: &'a [u8],
+    /// H*W metres, every value finite (values outside the range are clipped).
+    pub depth_m: &'a [f32],
+    /// [min, max] metres the depth is normalised into.
+    pub range_m: [f32; 2],
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct FrameOutput {
+    pub depth_m: Vec<f32>,
+    /// Class index per pixel (nearest palette colour), when asked for.
+    pub class_map: Option<Vec<u8>>,
+    /// The decoded semantic image, [3, H, W] in [-1, 1], when asked for.
+    pub semantic_rgb: Option<Vec<f32>>,
+}
+
+/// Time per stage of one `predict` call.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct StageTimes {
+    pub preprocess: Duration,
+    pub encode: Duration,
+    pub unet: Duration,
+    pub decode: Duration,
+}
+
+/// Overrides for the ablation: step count and schedule.
+#[derive(Debug, Clone, Default)]
+pub struct LoadOptions {
+    /// Inference steps (default 1).
+    pub steps: Option<usize>,
+    /// Force the zero-terminal-SNR rescale on or off (default: the scheduler config's value).
+    pub zero_snr: Option<bool>,
+}
+
+pub struct DidSee {
+    pub unet: UNet,
+    pub vae: Vae,
+    pub schedule: NoiseSchedule,
+    pub config: DidSeeConfig,
+    embedding: Tensor,
+    steps: usize,
+    device: Device,
+}
+
+impl DidSee {
+    /// Loads a model folder (see [`crate::folder`]).
+    pub fn load(dir: &Path, device: &Device, options: &LoadOptions) -> Result<Self> {
+        let unet_config: UNetConfig = read_json(&dir.join("unet/config.json"))?;
+        let vae_config: VaeConfig = read_json(&dir.join("vae/config.json"))?;
+        let mut sched_config: SchedulerConfig =
+            read_json(&dir.join("scheduler/scheduler_config.json"))?;
+        if let Some(z) = options.zero_snr {
+            sched_config.rescale_betas_zero_snr = z;
+        }
+        let didsee_path = dir.join("didsee.json");
+        let config: DidSeeConfig = if didsee_path.exists() {
+            read_json(&didsee_path)?
+        } else {
+            DidSeeConfig::default()
+        };
+        if config.palette.is_empty() || config.palette.len() > 256 {
+            return Err(ModelError::File {
+                path: didsee_path,
+                message: format!("palette: {} colours, allowed 1..=256", config.palette.len()),
+            });
+        }
+        let mode = if config.cross_task_attention {
+            SelfAttentionMode::CrossTask
+        } else {
+            SelfAttentionMode::PerSample
+        };
+        let (vb, _) = weights(dir, "unet", device)?;
+        let unet = UNet::new(vb, unet_config, mode)?;
+        if config.task_switcher != unet.has_task_switcher() {
+            return Err(ModelError::Invalid(format!(
+                "{}: task_switcher is {} but unet/config.json {} a class embedding",
+                didsee_path.display(),
+                config.task_switcher,
+                if unet.has_task_switcher() {
+                    "has"
+                } else {
+                    "has no"
+                }
+            )));
+        }
+        let (vb, _) = weights(dir, "vae", device)?;
+        let vae = Vae::new(vb, vae_config)?;
+        if unet.config.in_channels != 3 * vae.config.latent_channels {
+            return Err(ModelError::Invalid(format!(
+                "unet/config.json: in_channels {} but a DidSee UNet takes rgb, depth and target latents: 3 x {} (run `didsee init-from-sd2` on a stock SD2 folder)",
+                unet.config.in_channels, vae.config.latent_channels
+            )));
+        }
+        let embedding = read_embedding(
+            &dir.join(&config.empty_prompt_embedding),
+            unet.config.cross_attention_dim,
+            device,
+        )?;
+        let schedule = NoiseSchedule::from_config(&sched_config)?;
+        let steps = options.steps.unwrap_or(1);
+        schedule.timesteps(steps)?;
+        Ok(Self {
+            unet,
+            vae,
+            schedule,
+            config,
+            embedding,
+            steps,
+            device: device.clone(),
+        })
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Input sizes must be multiples of this (the pipeline pads to it).
+    pub fn size_multiple(&self) -> usize {
+        self.vae.config.downsampling_factor()
+    }
+
+    /// Completes a batch of frames of one size in one UNet call.
+    pub fn predict(
+        &self,
+        frames: &[FrameInput<'_>],
+        want_semantic: bool,
+    ) -> Result<(Vec<FrameOutput>, StageTimes)> {
+        let mut times = StageTimes::default();
+        let Some(first) = frames.first() else {
+            return Ok((Vec::new(), times));
+        };
+        let (w, h) = (first.width, first.height);
+        let n = frames.len();
+        let t0 = Instant::now();
+        let mut rgb = Vec::with_capacity(n * 3 * w * h);
+        let mut depth = Vec::with_capacity(n * 3 * w * h);
+        for f in frames {
+            check_frame(f, w, h)?;
+            for c in 0..3 {
+                rgb.extend((0..w * h).map(|i| f.rgb[3 * i + c] as f32 / 255.0 * 2.0 - 1.0));
+            }
+            let [lo, hi] = f.range_m;
+            let norm: Vec<f32> = f
+                .depth_m
+                .iter()
+                .map(|&d| 2.0 * (d.clamp(lo, hi) - lo) / (hi - lo) - 1.0)
+                .collect();
+            for _ in 0..3 {
+                depth.extend_from_slice(&norm);
+            }
+        }
+        let images = Tensor::cat(
+            &[
+                Tensor::from_vec(rgb, (n, 3, h, w), &self.device)?,
+                Tensor::from_vec(depth, (n, 3, h, w), &self.device)?,
+            ],
+            0,
+        )?;
+        let m = self.size_multiple();
+        let (ph, pw) = (h.div_ceil(m) * m, w.div_ceil(m) * m);
+        let images = images
+            .pad_with_same(2, 0, ph - h)?
+            .pad_with_same(3, 0, pw - w)?;
+        times.preprocess = t0.elapsed();
+
+        let t1 = Instant::now();
+        let scale = self.vae.config.scaling_factor;
+        let latents = (self.vae.encode_mean(&images)? * scale)?;
+        let (z_rgb, z_depth) = (latents.narrow(0, 0, n)?, latents.narrow(0, n, n)?);
+        times.encode = t1.elapsed();
+
+        let t2 = Instant::now();
+        let tasks = if self.unet.has_task_switcher() { 2 } else { 1 };
+        let z_target = match self.config.target_input {
+            TargetInput::Zeros => z_rgb.zeros_like()?,
+            TargetInput::Noise => seeded_noise(z_rgb.dims(), &self.device)?,
+        };
+        let cond = Tensor::cat(&[&z_rgb, &z_depth], 1)?;
+        let cond = Tensor::cat(&vec![&cond; tasks], 0)?;
+        let labels = if tasks == 2 {
+            Some(TaskSwitcher::batch_labels(n, &self.device)?)
+        } else {
+            None
+        };
+        let context = self.embedding.repeat((tasks * n, 1, 1))?;
+        let mut z_t = Tensor::cat(&vec![&z_target; tasks], 0)?;
+        let timesteps = self.schedule.timesteps(self.steps)?;
+        let mut x0 = z_t.clone();
+        for &t in &timesteps {
+            let input = Tensor::cat(&[&cond, &z_t], 1)?;
+            let tt = Tensor::full(t as f32, tasks * n, &self.device)?;
+            let v = self.unet.forward(&input, &tt, labels.as_ref(), &context)?;
+            let (a, b) = self.schedule.coefficients(t);
+            // v-prediction: x0 = sqrt(ab) z_t - sqrt(1-ab) v (= -v at t = T-1 with zero SNR).
+            x0 = ((&z_t * a)? - (&v * b)?)?;
+            let eps = ((&v * a)? + (&z_t * b)?)?;
+            let (_, ab_prev) = self.schedule.previous(t, self.steps);
+            z_t = ((&x0 * ab_prev.sqrt())? + (eps * (1.0 - ab_prev).sqrt())?)?;
+        }
+        times.unet = t2.elapsed();
+
+        let t3 = Instant::now();
+        let decode_n = if want_semantic && tasks == 2 {
+            2 * n
+        } else {
+            n
+        };
+        let decoded = self.vae.decode(&(x0.narrow(0, 0, decode_n)? / scale)?)?;
+        let decoded = decoded.narrow(2, 0, h)?.narrow(3, 0, w)?.contiguous()?;
+        let depth_n = decoded
+            .narrow(0, 0, n)?
+            .mean(1)?
+            .clamp(-1f32, 1f32)?
+            .flatten_from(1)?
+            .to_vec2::<f32>()?;
+        let semantic = if decode_n > n {
+            Some(decoded.narrow(0, n, n)?.flatten_from(1)?.to_vec2::<f32>()?)
+        } else {
+            None
+        };
+        let mut out = Vec::with_capacity(n);
+        for (i, f) in frames.iter().enumerate() {
+            let [lo, hi] = f.range_m;
+            let depth_m = depth_n[i]
+                .iter()
+                .map(|&v| (v + 1.0) * 0.5 * (hi - lo) + lo)
+                .collect();
+            let (class_map, semantic_rgb) = match &semantic {
+                Some(s) => (Some(self.nearest_palette(&s[i], w * h)), Some(s[i].clone())),
+                None => (None, None),
+            };
+            out.push(FrameOutput {
+                depth_m,
+                class_map,
+                semantic_rgb,
+            });
+        }
+        times.decode = t3.elapsed();
+        Ok((out, times))
+    }
+
+    /// Class of each pixel of a decoded [3, H*W] image: the nearest palette colour.
+    fn nearest_palette(&self, chw: &[f32], pixels: usize) -> Vec<u8> {
+        let palette: Vec<[f32; 3]> = self
+            .config
+            .palette
+            .iter()
+            .map(|c| c.map(|v| v as f32 / 255.0 * 2.0 - 1.0))
+            .collect();
+        (0..pixels)
+            .map(|i| {
+                let px = [chw[i], chw[pixels + i], chw[2 * pixels + i]];
+                let mut best = (0u8, f32::INFINITY);
+                for (k, c) in palette.iter().enumerate() {
+                    let d: f32 = (0..3).map(|j| (px[j] - c[j]).powi(2)).sum();
+                    if d < best.1 {
+                        best = (k as u8, d);
+                    }
+                }
+                best.0
+            })
+            .collect()
+    }
+}
+
+fn check_frame(f: &FrameInput<'_>, w: usize, h: usize) -> Result<()> {
+    if (f.width, f.height) != (w, h) {
+        return Err(ModelError::Invalid(format!(
+            "a batch must have one size: {}x{} after {w}x{h}",
+            f.width, f.height
+        )));
+    }
+    if f.rgb.len() != w * h * 3 || f.depth_m.len() != w * h {
+        return Err(ModelError::Invalid(format!(
+            "frame buffers: rgb {} and depth {} values for {w}x{h}",
+            f.rgb.len(),
+            f.depth_m.len()
+        )));
+    }
+    let [lo, hi] = f.range_m;
+    if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+        return Err(ModelError::Invalid(format!(
+            "range_m: [{lo}, {hi}] must be finite with min < max"
+        )));
+    }
+    let missing = f.depth_m.iter().filter(|d| !d.is_finite()).count();
+    if missing > 0 {
+        return Err(ModelError::Invalid(format!(
+            "depth_m: {missing} pixels are missing; fill holes before the model (as its training did)"
+        )));
+    }
+    Ok(())
+}
+
+/// Deterministic N(0, 1) noise (for models trained with noise as the target input).
+fn seeded_noise(dims: &[usize], device: &Device) -> Result<Tensor> {
+    let n: usize = dims.iter().product();
+    let mut state = 0x9E37_79B9_7F4A_7C15u64;
+    let mut uniform = || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    };
+    let v: Vec<f32> = (0..n)
+        .map(|_| {
+            let (u1, u2) = (uniform(), uniform());
+            ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
+        })
+        .collect();
+    Ok(Tensor::from_vec(v, dims, device)?.to_dtype(DType::F32)?)
+}

@@ -1,0 +1,199 @@
+//! Parity with diffusers: tiny random-weight models and their outputs, written by
+//! `tools/make_reference_fixtures.py` (torch + diffusers, developer-side) into tests/fixtures.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use didsee_model::attention::SelfAttentionMode;
+use didsee_model::config::{UNetConfig, VaeConfig};
+use didsee_model::embeddings::Timesteps;
+use didsee_model::folder::{read_json, read_tensors, weights};
+use didsee_model::unet::UNet;
+use didsee_model::vae::Vae;
+use didsee_model::{DidSee, FrameInput, LoadOptions};
+
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures")
+}
+
+fn reference(name: &str) -> HashMap<String, Tensor> {
+    read_tensors(&fixtures().join("reference").join(name), &Device::Cpu).unwrap()
+}
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims(), "shapes");
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+fn unet(dir: &str, mode: SelfAttentionMode) -> UNet {
+    let dir = fixtures().join(dir);
+    let config: UNetConfig = read_json(&dir.join("unet/config.json")).unwrap();
+    let (vb, _) = weights(&dir, "unet", &Device::Cpu).unwrap();
+    UNet::new(vb, config, mode).unwrap()
+}
+
+#[test]
+fn didsee_unet_matches_diffusers() {
+    let r = reference("unet_didsee.safetensors");
+    let model = unet("tiny-didsee", SelfAttentionMode::CrossTask);
+    let out = model
+        .forward(
+            &r["sample"],
+            &r["timestep"],
+            Some(&r["class_labels"]),
+            &r["encoder_hidden_states"],
+        )
+        .unwrap();
+    let err = max_abs_diff(&out, &r["output"]);
+    eprintln!("didsee unet (batch 4, latent 5x7, cross-task attention) max abs error {err:e}");
+    assert!(err < 1e-4, "{err}");
+    // The cross-task attention is load-bearing: per-sample attention gives another answer.
+    let plain = unet("tiny-didsee", SelfAttentionMode::PerSample)
+        .forward(
+            &r["sample"],
+            &r["timestep"],
+            Some(&r["class_labels"]),
+            &r["encoder_hidden_states"],
+        )
+        .unwrap();
+    assert!(max_abs_diff(&plain, &r["output"]) > 1e-2);
+}
+
+#[test]
+fn plain_sd2_unet_matches_diffusers() {
+    let r = reference("unet_plain.safetensors");
+    let model = unet("tiny-sd2-unet", SelfAttentionMode::PerSample);
+    let out = model
+        .forward(
+            &r["sample"],
+            &r["timestep"],
+            None,
+            &r["encoder_hidden_states"],
+        )
+        .unwrap();
+    let err = max_abs_diff(&out, &r["output"]);
+    eprintln!("plain unet (batch 2, latent 6x8) max abs error {err:e}");
+    assert!(err < 1e-4, "{err}");
+}
+
+#[test]
+fn vae_encode_mean_and_decode_match_diffusers() {
+    let r = reference("vae.safetensors");
+    let dir = fixtures().join("tiny-didsee");
+    let config: VaeConfig = read_json(&dir.join("vae/config.json")).unwrap();
+    let (vb, _) = weights(&dir, "vae", &Device::Cpu).unwrap();
+    let vae = Vae::new(vb, config).unwrap();
+    let mean = vae.encode_mean(&r["image"]).unwrap();
+    let e1 = max_abs_diff(&mean, &r["latent_mean"]);
+    let decoded = vae.decode(&r["latent"]).unwrap();
+    let e2 = max_abs_diff(&decoded, &r["decoded"]);
+    eprintln!("vae encode mean max abs error {e1:e}, decode {e2:e}");
+    assert!(e1 < 1e-4 && e2 < 1e-4, "{e1} {e2}");
+}
+
+#[test]
+fn timestep_embedding_matches_diffusers() {
+    let r = reference("timestep_embedding_999.safetensors");
+    let e = Timesteps::new(320, true, 0.0)
+        .forward(&r["timestep"])
+        .unwrap();
+    let err = max_abs_diff(&e, &r["embedding"]);
+    eprintln!("timestep embedding at 999 max abs error {err:e}");
+    assert!(err < 1e-4, "{err}");
+}
+
+#[test]
+fn single_step_pipeline_matches_diffusers() {
+    let r = reference("pipeline.safetensors");
+    let model = DidSee::load(
+        &fixtures().join("tiny-didsee"),
+        &Device::Cpu,
+        &LoadOptions::default(),
+    )
+    .unwrap();
+    let rgb: Vec<u8> = r["rgb"]
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+        .iter()
+        .map(|&v| v as u8)
+        .collect();
+    let depth: Vec<f32> = r["depth_m"].flatten_all().unwrap().to_vec1().unwrap();
+    let (h, w) = (23, 19);
+    let frame = FrameInput {
+        width: w,
+        height: h,
+        rgb: &rgb,
+        depth_m: &depth,
+        range_m: [0.3, 1.5],
+    };
+    let (out, _) = model.predict(&[frame], true).unwrap();
+    let pred = Tensor::from_vec(out[0].depth_m.clone(), (h, w), &Device::Cpu).unwrap();
+    let e_depth = max_abs_diff(&pred, &r["pred_depth_m"]);
+    let sem = Tensor::from_vec(
+        out[0].semantic_rgb.clone().unwrap(),
+        (3, h, w),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let e_sem = max_abs_diff(&sem, &r["semantic_decoded"]);
+    eprintln!("pipeline (23x19, padded) depth max abs error {e_depth:e} m, semantic {e_sem:e}");
+    assert!(e_depth < 1e-4 && e_sem < 1e-4, "{e_depth} {e_sem}");
+    // Batched: two requests in one call give each the same answer as alone.
+    let (two, _) = model.predict(&[frame, frame], false).unwrap();
+    let again = Tensor::from_vec(two[1].depth_m.clone(), (h, w), &Device::Cpu).unwrap();
+    assert!(max_abs_diff(&again, &pred) < 1e-5);
+}
+
+#[test]
+fn scheduler_matches_diffusers() {
+    let text = std::fs::read_to_string(fixtures().join("reference/scheduler.json")).unwrap();
+    let j: serde_json::Value = serde_json::from_str(&text).unwrap();
+    for (key, rescale) in [
+        ("alphas_cumprod_original_float64", false),
+        ("alphas_cumprod_rescaled_float64", true),
+        ("alphas_cumprod_original", false),
+        ("alphas_cumprod_rescaled", true),
+    ] {
+        let want: Vec<f64> = serde_json::from_value(j[key].clone()).unwrap();
+        let c =
+            serde_json::json!({"rescale_betas_zero_snr": rescale, "timestep_spacing": "trailing"});
+        let s =
+            didsee_model::schedule::NoiseSchedule::from_config(&serde_json::from_value(c).unwrap())
+                .unwrap();
+        let err = s
+            .alphas_cumprod
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        eprintln!("{key}: max abs error {err:e}");
+        assert!(err < 1e-6, "{key} {err}");
+    }
+    for spacing in ["trailing", "leading", "linspace"] {
+        let c = serde_json::json!({"rescale_betas_zero_snr": true, "timestep_spacing": spacing});
+        let s =
+            didsee_model::schedule::NoiseSchedule::from_config(&serde_json::from_value(c).unwrap())
+                .unwrap();
+        let lists = j["timesteps"][spacing].as_object().unwrap();
+        for (n, want) in lists {
+            let want: Vec<usize> = serde_json::from_value(want.clone()).unwrap();
+            assert_eq!(
+                s.timesteps(n.parse().unwrap()).unwrap(),
+                want,
+                "{spacing} {n}"
+            );
+        }
+    }
+}
