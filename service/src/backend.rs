@@ -62,6 +62,20 @@ pub enum BackendError {
 pub trait Backend {
     /// Name shown by `didsee status`.
     fn name(&self) -> &str;
+
+    /// Completes several frames of one size; models batch them into one call. `outs` has one
+    /// cleared output per input.
+    fn complete_batch(
+        &mut self,
+        inputs: &[BackendInput<'_>],
+        outs: &mut [BackendOutput],
+    ) -> Result<(), BackendError> {
+        for (input, out) in inputs.iter().zip(outs.iter_mut()) {
+            self.complete(input, out)?;
+        }
+        Ok(())
+    }
+
     /// Completes `input` into `out` (already cleared by the caller).
     fn complete(
         &mut self,
@@ -128,7 +142,40 @@ impl Backend for FillBackend {
 }
 
 /// The backends `--backend` accepts.
-pub const BACKENDS: &str = "fill, nearest, noop";
+pub const BACKENDS: &str = "didsee (with --model DIR), fill, nearest, noop";
+
+/// What `--backend` and its options name.
+#[derive(Debug, Clone, Default)]
+pub struct BackendSpec {
+    pub name: String,
+    /// Model folder for `didsee`.
+    pub model: Option<std::path::PathBuf>,
+    /// Inference steps for `didsee` (1 = the paper's single step).
+    pub steps: Option<usize>,
+    /// `original` or `zero-snr`; `None` = the checkpoint's scheduler config.
+    pub schedule: Option<String>,
+    /// `cpu` or `cuda`.
+    pub device: Option<String>,
+}
+
+/// Builds any backend, the model one included.
+pub fn build(spec: &BackendSpec) -> Result<Box<dyn Backend>, BackendError> {
+    if spec.name == "didsee" {
+        return Ok(Box::new(crate::model_backend::ModelBackend::load(spec)?));
+    }
+    if spec.model.is_some() {
+        return Err(BackendError::Failed(format!(
+            "--model: only the didsee backend loads a model, not '{}'",
+            spec.name
+        )));
+    }
+    by_name(&spec.name).ok_or_else(|| {
+        BackendError::Failed(format!(
+            "--backend {}: unknown; allowed: {BACKENDS}",
+            spec.name
+        ))
+    })
+}
 
 pub fn by_name(name: &str) -> Option<Box<dyn Backend>> {
     match name {

@@ -2,6 +2,7 @@
 //!
 //! - [`fill`]: classical hole filling (the `fill` backend and the model's preprocessing);
 //! - [`backend`]: the trait the daemon drives, with the classical backends;
+//! - [`model_backend`]: the DidSee model as a backend;
 //! - [`daemon`]: the iceoryx2 server loop;
 //! - [`geometry`]: pinhole back-projection;
 //! - [`output`]: the files `didsee complete` writes (PNG mm, NPY metres, PLY, JSON);
@@ -11,5 +12,6 @@ pub mod backend;
 pub mod daemon;
 pub mod fill;
 pub mod geometry;
+pub mod model_backend;
 pub mod output;
 pub mod sample;

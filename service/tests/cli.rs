@@ -40,7 +40,8 @@ fn unknown_backend_lists_the_allowed_ones() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        err.contains("--backend magic") && err.contains("fill, nearest, noop"),
+        err.contains("--backend magic")
+            && err.contains("didsee (with --model DIR), fill, nearest, noop"),
         "{err}"
     );
 }

@@ -31,6 +31,8 @@ pub fn loadgen_bin() -> PathBuf {
 
 /// A service name no other test (or test run) uses.
 pub fn unique_service(test: &str) -> String {
+    // Clients in this process: iceoryx2's "no config file" notice is noise here.
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     format!("didsee-test/{test}/{}", std::process::id())
 }
 

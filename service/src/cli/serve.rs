@@ -1,15 +1,49 @@
+use std::path::PathBuf;
+
 use anyhow::{anyhow, Result};
 use clap::Args;
 use didsee_proto::DEFAULT_SERVICE;
-use didsee_service::backend::{by_name, BACKENDS};
+use didsee_service::backend::{build, BackendSpec};
 use didsee_service::daemon::{serve, DaemonConfig};
+
+/// Which backend to run and its options (shared by `serve` and `bench model`).
+#[derive(Args, Debug, Clone)]
+pub struct BackendArgs {
+    /// Backend: didsee (the model; needs --model), fill (colour-guided hole filling), nearest
+    /// (TransCG-style nearest valid pixel), noop (returns the input depth; transport benchmarks).
+    #[arg(long, default_value = "fill")]
+    pub backend: String,
+    /// DidSee model folder (diffusers layout: unet/, vae/, scheduler/, didsee.json and the
+    /// empty-prompt embedding).
+    #[arg(long, value_name = "DIR")]
+    pub model: Option<PathBuf>,
+    /// Inference steps (1 = the paper's single step; more runs DDIM, for the ablation).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Noise schedule: original or zero-snr (default: the checkpoint's scheduler config).
+    #[arg(long)]
+    pub schedule: Option<String>,
+    /// cpu, or cuda (needs a binary built with --features cuda).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+impl BackendArgs {
+    pub fn spec(&self) -> BackendSpec {
+        BackendSpec {
+            name: self.backend.clone(),
+            model: self.model.clone(),
+            steps: self.steps,
+            schedule: self.schedule.clone(),
+            device: Some(self.device.clone()),
+        }
+    }
+}
 
 #[derive(Args, Debug)]
 pub struct ServeArgs {
-    /// Backend: fill (colour-guided hole filling), nearest (TransCG-style nearest valid
-    /// pixel), noop (returns the input depth; for transport benchmarks).
-    #[arg(long, default_value = "fill")]
-    backend: String,
+    #[command(flatten)]
+    backend: BackendArgs,
     /// iceoryx2 service name clients connect to.
     #[arg(long, default_value = DEFAULT_SERVICE)]
     service: String,
@@ -19,21 +53,27 @@ pub struct ServeArgs {
     /// Also complete camera frames published on this topic and publish them on TOPIC/completed.
     #[arg(long, value_name = "TOPIC")]
     stream: Option<String>,
+    /// Most same-size requests run in one backend call.
+    #[arg(long, default_value_t = 4)]
+    max_batch: usize,
 }
 
 pub fn run(a: ServeArgs) -> Result<()> {
-    let backend = by_name(&a.backend)
-        .ok_or_else(|| anyhow!("--backend {}: unknown; allowed: {BACKENDS}", a.backend))?;
     if a.max_clients == 0 || a.max_clients > 256 {
         return Err(anyhow!(
             "--max-clients {}: must be in 1..=256",
             a.max_clients
         ));
     }
+    if a.max_batch == 0 || a.max_batch > 64 {
+        return Err(anyhow!("--max-batch {}: must be in 1..=64", a.max_batch));
+    }
+    let backend = build(&a.backend.spec())?;
     let config = DaemonConfig {
         service: a.service,
         max_clients: a.max_clients,
         stream_topic: a.stream,
+        max_batch: a.max_batch,
         ..Default::default()
     };
     serve(config, backend, || {

@@ -30,7 +30,7 @@ use tracing::{debug, info, info_span, warn};
 
 use crate::backend::Backend;
 use queue::FairQueue;
-use respond::{handle, Outcome, Scratch};
+use respond::{handle, prepare, run_batch, Outcome, Prepared, Scratch};
 
 type Request = ActiveRequest<Ipc, [u8], RequestHeader, [u8], ResponseHeader>;
 
@@ -44,6 +44,8 @@ pub struct DaemonConfig {
     /// Dead-node cleanup and queue pruning period.
     pub housekeeping: Duration,
     pub shm_dir: PathBuf,
+    /// Most same-size requests (of different clients, in turn) run in one backend call.
+    pub max_batch: usize,
 }
 
 impl Default for DaemonConfig {
@@ -55,6 +57,7 @@ impl Default for DaemonConfig {
             limits: Limits::default(),
             housekeeping: Duration::from_millis(250),
             shm_dir: PathBuf::from("/dev/shm"),
+            max_batch: 4,
         }
     }
 }
@@ -304,6 +307,14 @@ pub fn serve(
         busy = false;
         if let Some(q) = queue.pop() {
             busy = true;
+            let key = batch_key(q.request.user_header());
+            let mut batch = vec![q];
+            while batch.len() < config.max_batch.max(1) {
+                match queue.pop_if(|c| batch_key(c.request.user_header()) == key) {
+                    Some(q) => batch.push(q),
+                    None => break,
+                }
+            }
             let status = |counters: &Counters| {
                 status_json(
                     &config,
@@ -314,8 +325,8 @@ pub fn serve(
                     stream.as_ref(),
                 )
             };
-            serve_one(
-                q,
+            serve_batch(
+                batch,
                 &service,
                 &reply,
                 &config.limits,
@@ -333,52 +344,103 @@ pub fn serve(
     Ok(())
 }
 
-/// Runs one queued request and answers it, unless its client has gone.
+/// Requests with the same key can share one backend call.
+fn batch_key(h: &RequestHeader) -> (u32, u32, u16, u32) {
+    (
+        h.width,
+        h.height,
+        h.kind,
+        h.flags & didsee_proto::RequestFlags::WANT_SEMANTIC,
+    )
+}
+
+/// Runs queued requests (one backend call for all valid frames) and answers each, unless its
+/// client has gone.
 #[allow(clippy::too_many_arguments)]
-fn serve_one(
-    q: Queued,
+fn serve_batch(
+    batch: Vec<Queued>,
     service: &RequestResponse,
     reply: &Notifier<Ipc>,
     limits: &Limits,
     backend: &mut dyn Backend,
     scratch: &mut Scratch,
     counters: &mut Counters,
-    status: impl FnOnce(&Counters) -> Vec<u8>,
+    status: impl Fn(&Counters) -> Vec<u8>,
 ) {
-    if !client_alive(service, &q.request) {
-        counters.dropped += 1;
-        debug!("client gone before its request ran: dropped");
-        retire(service, q.request);
-        return;
+    let mut live = Vec::with_capacity(batch.len());
+    for q in batch {
+        if client_alive(service, &q.request) {
+            live.push(q);
+        } else {
+            counters.dropped += 1;
+            debug!("client gone before its request ran: dropped");
+            retire(service, q.request);
+        }
     }
-    let h = *q.request.user_header();
-    let span = info_span!("request", id = h.request_id, w = h.width, h = h.height);
-    let _enter = span.enter();
-    let outcome = handle(
-        &h,
-        q.request.payload(),
-        limits,
-        backend,
-        scratch,
-        q.received_at.elapsed(),
-        || status(counters),
+    let Some(first) = live.first() else {
+        return;
+    };
+    let h0 = *first.request.user_header();
+    let span = info_span!(
+        "request",
+        id = h0.request_id,
+        w = h0.width,
+        h = h0.height,
+        batch = live.len()
     );
-    if !client_alive(service, &q.request) {
-        counters.dropped += 1;
-        debug!("client left while its request ran: answer dropped");
+    let _enter = span.enter();
+    let headers: Vec<RequestHeader> = live.iter().map(|q| *q.request.user_header()).collect();
+    let mut outcomes: Vec<Option<Outcome>> = (0..live.len()).map(|_| None).collect();
+    {
+        let mut jobs = Vec::new();
+        let mut job_of = Vec::new();
+        for (i, q) in live.iter().enumerate() {
+            let prepared = prepare(
+                &headers[i],
+                q.request.payload(),
+                limits,
+                scratch,
+                jobs.len(),
+                q.received_at.elapsed(),
+                || status(counters),
+            );
+            match prepared {
+                Prepared::Done(o) => outcomes[i] = Some(o),
+                Prepared::Frame(job) => {
+                    jobs.push(job);
+                    job_of.push(i);
+                }
+            }
+        }
+        if !jobs.is_empty() {
+            for (o, i) in run_batch(&jobs, backend, scratch).into_iter().zip(job_of) {
+                outcomes[i] = Some(o);
+            }
+        }
+    }
+    for (q, outcome) in live.into_iter().zip(outcomes) {
+        let Some(outcome) = outcome else {
+            retire(service, q.request);
+            continue;
+        };
+        let h = *q.request.user_header();
+        if !client_alive(service, &q.request) {
+            counters.dropped += 1;
+            debug!("client left while its request ran: answer dropped");
+            retire(service, q.request);
+            continue;
+        }
+        if outcome.header.status == 0 {
+            counters.served += 1;
+        } else {
+            counters.rejected += 1;
+        }
+        if let Err(e) = respond_to(&q.request, outcome, scratch) {
+            warn!("could not answer request {}: {e}", h.request_id);
+        }
+        notify_client(reply, h.reply_listener());
         retire(service, q.request);
-        return;
     }
-    if outcome.header.status == 0 {
-        counters.served += 1;
-    } else {
-        counters.rejected += 1;
-    }
-    if let Err(e) = respond_to(&q.request, outcome, scratch) {
-        warn!("could not answer request {}: {e}", h.request_id);
-    }
-    notify_client(reply, h.reply_listener());
-    retire(service, q.request);
 }
 
 fn drain(

@@ -33,6 +33,16 @@ impl<T> FairQueue<T> {
         item
     }
 
+    /// Pops the head of the next client in turn if `pred` accepts it (to batch it with the
+    /// item just popped); otherwise leaves the queue as it was.
+    pub fn pop_if(&mut self, pred: impl Fn(&T) -> bool) -> Option<T> {
+        let (_, q) = self.clients.front()?;
+        if !q.front().is_some_and(&pred) {
+            return None;
+        }
+        self.pop()
+    }
+
     /// Moves the items `keep` rejects into `taken`, in queue order per client.
     pub fn retain_or_take(&mut self, mut keep: impl FnMut(&T) -> bool, taken: &mut Vec<T>) {
         for (_, q) in &mut self.clients {
@@ -79,6 +89,22 @@ mod tests {
             vec![(1, 0), (2, 0), (3, 0), (1, 1), (2, 1), (1, 2), (1, 3)]
         );
         assert!(q.is_empty());
+    }
+
+    #[test]
+    fn pop_if_takes_only_a_matching_head_in_turn() {
+        let mut q = FairQueue::default();
+        q.push(1, (64, 'a'));
+        q.push(2, (64, 'b'));
+        q.push(3, (32, 'c'));
+        q.push(1, (64, 'd'));
+        let first = q.pop().unwrap();
+        assert_eq!(first, (64, 'a'));
+        assert_eq!(q.pop_if(|x| x.0 == first.0), Some((64, 'b')));
+        // Client 3's head does not match: nothing is taken, order is kept.
+        assert_eq!(q.pop_if(|x| x.0 == first.0), None);
+        assert_eq!(q.pop(), Some((32, 'c')));
+        assert_eq!(q.pop(), Some((64, 'd')));
     }
 
     #[test]

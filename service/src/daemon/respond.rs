@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use didsee_proto::{
     validate_request, Limits, ProtocolError, RequestHeader, RequestKind, RequestView,
-    ResponseHeader, ResponseLayout, ResponseSections, Status,
+    ResponseHeader, ResponseLayout, ResponseSections, Status, ValidRequest,
 };
 use tracing::{debug, warn};
 
@@ -14,12 +14,26 @@ use crate::backend::{Backend, BackendInput, BackendOutput};
 use crate::fill::depth_to_metres;
 use crate::geometry::PinholeIntrinsics;
 
-/// Buffers reused across requests so the hot path does not allocate.
+/// Buffers reused across requests so the hot path does not allocate; one slot per request of
+/// a batch.
 #[derive(Default)]
 pub struct Scratch {
+    slots: Vec<Slot>,
+}
+
+#[derive(Default)]
+struct Slot {
     depth_in_m: Vec<f32>,
     output: BackendOutput,
     points_m: Vec<f32>,
+}
+
+impl Scratch {
+    fn ensure(&mut self, n: usize) {
+        if self.slots.len() < n {
+            self.slots.resize_with(n, Slot::default);
+        }
+    }
 }
 
 /// A computed answer waiting to be written into shared memory (its frame data is in the
@@ -34,7 +48,8 @@ pub struct Outcome {
 pub enum Body {
     Empty,
     Json(Vec<u8>),
-    Frame(ResponseLayout),
+    /// The layout, and the scratch slot holding the data.
+    Frame(ResponseLayout, usize),
 }
 
 impl Outcome {
@@ -42,7 +57,7 @@ impl Outcome {
         match &self.body {
             Body::Empty => 0,
             Body::Json(j) => j.len(),
-            Body::Frame(layout) => layout.total_len,
+            Body::Frame(layout, _) => layout.total_len,
         }
     }
 
@@ -51,17 +66,18 @@ impl Outcome {
         match &self.body {
             Body::Empty => {}
             Body::Json(j) => write_bytes(out, j),
-            Body::Frame(layout) => {
+            Body::Frame(layout, slot) => {
+                let slot = &scratch.slots[*slot];
                 write_bytes(
                     &mut out[..layout.depth_len],
-                    bytemuck::cast_slice(&scratch.output.depth_m),
+                    bytemuck::cast_slice(&slot.output.depth_m),
                 );
                 let mut end = layout.depth_len;
                 if let Some(off) = layout.class_offset {
                     zero(&mut out[end..off]);
                     write_bytes(
                         &mut out[off..off + layout.class_len],
-                        &scratch.output.class_map,
+                        &slot.output.class_map,
                     );
                     end = off + layout.class_len;
                 }
@@ -69,7 +85,7 @@ impl Outcome {
                     zero(&mut out[end..off]);
                     write_bytes(
                         &mut out[off..off + layout.points_len],
-                        bytemuck::cast_slice(&scratch.points_m),
+                        bytemuck::cast_slice(&slot.points_m),
                     );
                 }
             }
@@ -123,69 +139,156 @@ pub fn error_outcome(h: &RequestHeader, e: &ProtocolError) -> Outcome {
     }
 }
 
-/// Validates and runs one request. `status_json` produces the status payload on demand.
-pub fn handle(
+/// A validated frame request waiting for the backend.
+pub struct FrameJob<'a> {
+    header: RequestHeader,
+    valid: ValidRequest,
+    view: RequestView<'a>,
+    preprocess: Duration,
+    queue_wait: Duration,
+}
+
+impl FrameJob<'_> {
+    /// Requests that can share one backend call (same size and the same semantic wish).
+    pub fn batch_key(&self) -> (usize, usize, bool) {
+        (
+            self.valid.layout.width,
+            self.valid.layout.height,
+            self.valid.want_semantic,
+        )
+    }
+}
+
+/// A request after validation: answered already (error, status), or a frame to compute.
+pub enum Prepared<'a> {
+    Done(Outcome),
+    Frame(FrameJob<'a>),
+}
+
+/// Validates a request and, for a frame, converts its depth to metres into scratch slot
+/// `slot`. `status_json` produces the status payload on demand.
+pub fn prepare<'a>(
     h: &RequestHeader,
-    payload: &[u8],
+    payload: &'a [u8],
     limits: &Limits,
-    backend: &mut dyn Backend,
     scratch: &mut Scratch,
+    slot: usize,
     queue_wait: Duration,
     status_json: impl FnOnce() -> Vec<u8>,
-) -> Outcome {
+) -> Prepared<'a> {
     let valid = match validate_request(h, payload.len(), limits) {
         Ok(v) => v,
         Err(e) => {
             warn!(request_id = h.request_id, status = ?e.status, "rejected: {}", e.message);
-            return error_outcome(h, &e);
+            return Prepared::Done(error_outcome(h, &e));
         }
     };
     if valid.kind == RequestKind::Status {
         let mut header = base_header(h);
         header.sections = ResponseSections::JSON;
-        return Outcome {
+        return Prepared::Done(Outcome {
             header,
             body: Body::Json(status_json()),
             postprocess_started: Instant::now(),
-        };
+        });
     }
     let t0 = Instant::now();
     let view = match RequestView::new(&valid, payload) {
         Ok(v) => v,
-        Err(e) => return error_outcome(h, &e),
+        Err(e) => return Prepared::Done(error_outcome(h, &e)),
     };
-    depth_to_metres(&view.depth, valid.range, &mut scratch.depth_in_m);
-    let preprocess = t0.elapsed();
-    let (w, ht) = (valid.layout.width, valid.layout.height);
-    let input = BackendInput {
-        width: w,
-        height: ht,
-        color: view.color,
-        color_encoding: valid.color_encoding,
-        depth_m: &scratch.depth_in_m,
-        range: valid.range,
-        want_semantic: valid.want_semantic,
-    };
-    let out = &mut scratch.output;
-    out.clear();
+    scratch.ensure(slot + 1);
+    depth_to_metres(
+        &view.depth,
+        valid.range,
+        &mut scratch.slots[slot].depth_in_m,
+    );
+    Prepared::Frame(FrameJob {
+        header: *h,
+        valid,
+        view,
+        preprocess: t0.elapsed(),
+        queue_wait,
+    })
+}
+
+/// Runs the backend once over `jobs` (slots 0..n of `scratch`, as `prepare` filled them) and
+/// builds each answer.
+pub fn run_batch(
+    jobs: &[FrameJob<'_>],
+    backend: &mut dyn Backend,
+    scratch: &mut Scratch,
+) -> Vec<Outcome> {
+    let n = jobs.len();
+    scratch.ensure(n);
+    let (inputs_part, _) = scratch.slots.split_at_mut(n);
+    let mut outs: Vec<BackendOutput> = inputs_part
+        .iter_mut()
+        .map(|s| {
+            let mut o = std::mem::take(&mut s.output);
+            o.clear();
+            o
+        })
+        .collect();
+    let inputs: Vec<BackendInput<'_>> = jobs
+        .iter()
+        .zip(inputs_part.iter())
+        .map(|(j, s)| BackendInput {
+            width: j.valid.layout.width,
+            height: j.valid.layout.height,
+            color: j.view.color,
+            color_encoding: j.valid.color_encoding,
+            depth_m: &s.depth_in_m,
+            range: j.valid.range,
+            want_semantic: j.valid.want_semantic,
+        })
+        .collect();
     let t1 = Instant::now();
-    let result = backend.complete(&input, out);
+    let result = backend.complete_batch(&inputs, &mut outs);
     let model_wall = t1.elapsed();
-    if let Err(e) = result {
-        return error_outcome(
-            h,
-            &ProtocolError::new(Status::BackendError, format!("backend: {e}")),
+    drop(inputs);
+    for (slot, o) in scratch.slots.iter_mut().zip(outs) {
+        slot.output = o;
+    }
+    if n > 1 {
+        debug!(
+            batch = n,
+            model_us = micros(model_wall),
+            "batched backend call"
         );
     }
+    jobs.iter()
+        .enumerate()
+        .map(|(i, job)| match &result {
+            Err(e) => error_outcome(
+                &job.header,
+                &ProtocolError::new(Status::BackendError, format!("backend: {e}")),
+            ),
+            Ok(()) => finish(job, i, backend.name(), scratch, model_wall),
+        })
+        .collect()
+}
+
+fn finish(
+    job: &FrameJob<'_>,
+    slot_index: usize,
+    backend: &str,
+    scratch: &mut Scratch,
+    model_wall: Duration,
+) -> Outcome {
+    let h = &job.header;
+    let valid = &job.valid;
     let postprocess_started = Instant::now();
+    let slot = &mut scratch.slots[slot_index];
+    let out = &slot.output;
+    let (w, ht) = (valid.layout.width, valid.layout.height);
     if out.depth_m.len() != w * ht {
         return error_outcome(
             h,
             &ProtocolError::new(
                 Status::BackendError,
                 format!(
-                    "backend {} returned {} depth pixels for {w}x{ht}",
-                    backend.name(),
+                    "backend {backend} returned {} depth pixels for {w}x{ht}",
                     out.depth_m.len()
                 ),
             ),
@@ -194,9 +297,10 @@ pub fn handle(
     let has_class = valid.want_semantic && out.class_map.len() == w * ht;
     let want_points = valid.want_points && valid.intrinsics.is_some();
     if let Some(k) = valid.intrinsics.filter(|_| want_points) {
-        scratch.points_m.resize(w * ht * 3, 0.0);
-        PinholeIntrinsics::from(k).organised_cloud(&out.depth_m, w, &mut scratch.points_m);
+        slot.points_m.resize(w * ht * 3, 0.0);
+        PinholeIntrinsics::from(k).organised_cloud(&out.depth_m, w, &mut slot.points_m);
     }
+    let out = &slot.output;
     let layout = ResponseLayout::new(w, ht, has_class, want_points);
     let mut header = base_header(h);
     header.sections = ResponseSections::DEPTH
@@ -220,8 +324,8 @@ pub fn handle(
     } else {
         out.model
     };
-    header.timings.queue_wait_us = micros(queue_wait);
-    header.timings.preprocess_us = micros(preprocess + out.preprocess);
+    header.timings.queue_wait_us = micros(job.queue_wait);
+    header.timings.preprocess_us = micros(job.preprocess + out.preprocess);
     header.timings.model_us = micros(model);
     debug!(
         request_id = h.request_id,
@@ -234,7 +338,30 @@ pub fn handle(
     );
     Outcome {
         header,
-        body: Body::Frame(layout),
+        body: Body::Frame(layout, slot_index),
         postprocess_started,
+    }
+}
+
+/// Validates and runs one request (a batch of one).
+pub fn handle(
+    h: &RequestHeader,
+    payload: &[u8],
+    limits: &Limits,
+    backend: &mut dyn Backend,
+    scratch: &mut Scratch,
+    queue_wait: Duration,
+    status_json: impl FnOnce() -> Vec<u8>,
+) -> Outcome {
+    match prepare(h, payload, limits, scratch, 0, queue_wait, status_json) {
+        Prepared::Done(outcome) => outcome,
+        Prepared::Frame(job) => run_batch(std::slice::from_ref(&job), backend, scratch)
+            .pop()
+            .unwrap_or_else(|| {
+                error_outcome(
+                    h,
+                    &ProtocolError::new(Status::BackendError, "backend returned no answer"),
+                )
+            }),
     }
 }

@@ -1,0 +1,103 @@
+//! `didsee serve --backend didsee --model DIR` end to end: a real daemon with the tiny
+//! diffusers-parity model folder, answered through the client library, checked against the
+//! pipeline run in this process.
+
+mod common;
+
+use std::path::PathBuf;
+
+use common::*;
+use didsee_client::proto::DepthRange;
+use didsee_client::{Client, Frame};
+
+fn tiny_model() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-didsee")
+}
+
+fn frame_data(w: usize, h: usize, holes: bool) -> (Vec<u8>, Vec<u16>) {
+    let rgb = (0..w * h * 3).map(|i| ((i * 37) % 251) as u8).collect();
+    let depth = (0..w * h)
+        .map(|i| {
+            if holes && (i % 11 == 3) {
+                0
+            } else {
+                500 + ((i * 7) % 700) as u16
+            }
+        })
+        .collect();
+    (rgb, depth)
+}
+
+#[test]
+fn daemon_serves_the_model_and_matches_the_pipeline() {
+    let service = unique_service("model-backend");
+    let model = tiny_model();
+    let model_arg = model.to_string_lossy().to_string();
+    let _daemon = start_daemon(&service, &["--backend", "didsee", "--model", &model_arg]);
+    let (w, h) = (40u32, 30u32);
+
+    // Hole-free input: the daemon's answer must be the pipeline's, bit for bit up to f32 noise.
+    let (rgb, depth_mm) = frame_data(w as usize, h as usize, false);
+    let range = DepthRange::new(0.3, 1.5).unwrap();
+    let frame = Frame::realsense(w, h, &rgb, &depth_mm, 0.001)
+        .with_range_m(range)
+        .with_semantic();
+    let mut client = Client::connect(&service).unwrap();
+    let done = client.complete(&frame).unwrap();
+    let depth_m: Vec<f32> = depth_mm.iter().map(|&d| d as f32 * 0.001).collect();
+    let local =
+        didsee_model::DidSee::load(&model, &candle_core::Device::Cpu, &Default::default()).unwrap();
+    let input = didsee_model::FrameInput {
+        width: w as usize,
+        height: h as usize,
+        rgb: &rgb,
+        depth_m: &depth_m,
+        range_m: [0.3, 1.5],
+    };
+    let (want, _) = local.predict(&[input], true).unwrap();
+    let err = done
+        .depth_m
+        .iter()
+        .zip(&want[0].depth_m)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(err < 1e-5, "daemon vs in-process pipeline: {err}");
+    assert_eq!(done.class_map.as_deref(), want[0].class_map.as_deref());
+    assert!(done.depth_m.iter().all(|d| (0.3..=1.5).contains(d)));
+    assert!(done.timings.model_us > 0);
+
+    // With holes, intrinsics, points and a preset: a complete, finite answer.
+    let (rgb, depth_mm) = frame_data(w as usize, h as usize, true);
+    let frame = Frame::realsense(w, h, &rgb, &depth_mm, 0.001)
+        .with_intrinsics(50.0, 50.0, 20.0, 15.0)
+        .with_points()
+        .with_preset(didsee_client::proto::DepthRangePreset::TransCg);
+    let done = client.complete(&frame).unwrap();
+    assert!(done.depth_m.iter().all(|d| d.is_finite()));
+    assert_eq!(
+        done.points_m.as_ref().map(Vec::len),
+        Some((w * h * 3) as usize)
+    );
+    assert!(done.class_map.is_none());
+    let status = client.status().unwrap();
+    assert!(status.backend.starts_with("didsee"), "{}", status.backend);
+}
+
+#[test]
+fn bad_model_folder_is_refused_with_the_file_named() {
+    let dir = std::env::temp_dir().join(format!("didsee-empty-model-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = std::process::Command::new(didsee_bin())
+        .args(["serve", "--backend", "didsee", "--model"])
+        .arg(&dir)
+        .args(["--service", &unique_service("bad-model")])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("unet/config.json") && err.contains("cannot read"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
