@@ -493,6 +493,12 @@ pub struct DidSeeConfig {
     /// Class colours (RGB); class i decodes from the nearest colour.
     #[serde(default = "default_palette")]
     pub palette: Vec<[u8; 3]>,
+    /// Informational: the prompt convention of the stored embedding (2 or 77 tokens).
+    #[serde(default)]
+    pub empty_prompt_tokens: Option<usize>,
+    /// Informational: where the weights came from.
+    #[serde(default)]
+    pub initialised_from: Option<String>,
 }
 
 fn target_zeros() -> TargetInput {
@@ -508,6 +514,8 @@ impl Default for DidSeeConfig {
             empty_prompt_embedding: default_embedding_file(),
             default_range_m: default_range(),
             palette: default_palette(),
+            empty_prompt_tokens: None,
+            initialised_from: None,
         }
     }
 }

@@ -7,12 +7,15 @@
 
 pub mod attention;
 pub mod blocks;
+pub mod clip;
 pub mod config;
+pub mod convert;
 pub mod embeddings;
 pub mod error;
 pub mod folder;
 pub mod pipeline;
 pub mod schedule;
+pub mod sd2;
 pub mod unet;
 pub mod vae;
 

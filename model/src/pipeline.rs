@@ -133,6 +133,28 @@ impl DidSee {
         })
     }
 
+    /// Assembles a model from loaded parts (random-weight benchmarks, training).
+    pub fn from_parts(
+        unet: UNet,
+        vae: Vae,
+        schedule: NoiseSchedule,
+        config: DidSeeConfig,
+        embedding: Tensor,
+        steps: usize,
+    ) -> Result<Self> {
+        schedule.timesteps(steps)?;
+        let device = embedding.device().clone();
+        Ok(Self {
+            unet,
+            vae,
+            schedule,
+            config,
+            embedding,
+            steps,
+            device,
+        })
+    }
+
     pub fn device(&self) -> &Device {
         &self.device
     }

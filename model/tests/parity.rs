@@ -197,3 +197,114 @@ fn scheduler_matches_diffusers() {
         }
     }
 }
+
+#[test]
+fn clip_text_encoder_matches_transformers() {
+    let r = reference("clip_text.safetensors");
+    let dir = fixtures().join("tiny-sd2-text-encoder/text_encoder");
+    let config: didsee_model::clip::ClipTextConfig = read_json(&dir.join("config.json")).unwrap();
+    let tensors = read_tensors(&dir.join("model.safetensors"), &Device::Cpu).unwrap();
+    let vb = candle_nn::VarBuilder::from_tensors(tensors, candle_core::DType::F32, &Device::Cpu);
+    let clip = didsee_model::clip::ClipTextEncoder::new(vb, config).unwrap();
+    let ids: Vec<u32> = r["input_ids"]
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+        .iter()
+        .map(|&v| v as u32)
+        .collect();
+    let out = clip.forward(&ids, &Device::Cpu).unwrap();
+    let err = max_abs_diff(&out, &r["last_hidden_state"]);
+    eprintln!("clip text encoder max abs error {err:e}");
+    assert!(err < 1e-4, "{err}");
+}
+
+/// A stock-SD2-shaped folder from the tiny fixtures, converted, then loaded and run.
+#[test]
+fn init_from_sd2_converts_a_stock_folder() {
+    use didsee_model::convert::{init_from_sd2, PromptTokens, TokenIds};
+    let tmp = std::env::temp_dir().join(format!("didsee-init-{}", std::process::id()));
+    let sd2 = tmp.join("sd2");
+    let copy = |from: &Path, to: &Path| {
+        std::fs::create_dir_all(to).unwrap();
+        for e in std::fs::read_dir(from).unwrap() {
+            let e = e.unwrap();
+            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+        }
+    };
+    copy(&fixtures().join("tiny-sd2-unet/unet"), &sd2.join("unet"));
+    copy(&fixtures().join("tiny-didsee/vae"), &sd2.join("vae"));
+    copy(
+        &fixtures().join("tiny-sd2-text-encoder/text_encoder"),
+        &sd2.join("text_encoder"),
+    );
+    std::fs::create_dir_all(sd2.join("scheduler")).unwrap();
+    std::fs::write(
+        sd2.join("scheduler/scheduler_config.json"),
+        r#"{"_class_name": "DDIMScheduler", "beta_schedule": "scaled_linear", "prediction_type": "v_prediction", "timestep_spacing": "leading"}"#,
+    )
+    .unwrap();
+    let ids = TokenIds {
+        bos: 14,
+        eos: 15,
+        pad: 0,
+    };
+    let clip_ref = reference("clip_text.safetensors");
+    for (tokens, t) in [(PromptTokens::Two, 2usize), (PromptTokens::Full, 8)] {
+        let out = tmp.join(format!("didsee-{t}"));
+        let report = init_from_sd2(&sd2, &out, tokens, ids, 1).unwrap();
+        assert_eq!(report.conv_in, (vec![16, 4, 3, 3], vec![16, 12, 3, 3]));
+        assert_eq!(report.embedding_shape, vec![1, t, 16]);
+        // conv_in: the stock weight repeated three times and divided by 3.
+        let before = read_tensors(
+            &sd2.join("unet/diffusion_pytorch_model.safetensors"),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let after = read_tensors(
+            &out.join("unet/diffusion_pytorch_model.safetensors"),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let w0 = &before["conv_in.weight"];
+        let w1 = &after["conv_in.weight"];
+        for k in 0..3 {
+            let part = (w1.narrow(1, 4 * k, 4).unwrap() * 3.0).unwrap();
+            assert!(max_abs_diff(&part, w0) < 1e-6);
+        }
+        assert!(max_abs_diff(&before["conv_in.bias"], &after["conv_in.bias"]) == 0.0);
+        assert_eq!(after["class_embedding.linear_1.weight"].dims(), &[64, 4]);
+        // The stored embedding is the text encoder's output for [BOS, EOS, pad...].
+        let e = read_tensors(
+            &out.join("empty_prompt_embedding.safetensors"),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let want = clip_ref["last_hidden_state"].narrow(1, 0, t).unwrap();
+        assert!(max_abs_diff(&e["empty_prompt_embedding"], &want) < 1e-4);
+        // And the result is a loadable, runnable DidSee folder.
+        let model = DidSee::load(&out, &Device::Cpu, &LoadOptions::default()).unwrap();
+        let rgb = vec![100u8; 16 * 12 * 3];
+        let depth = vec![0.8f32; 16 * 12];
+        let frame = FrameInput {
+            width: 16,
+            height: 12,
+            rgb: &rgb,
+            depth_m: &depth,
+            range_m: [0.3, 1.5],
+        };
+        let (res, _) = model.predict(&[frame], true).unwrap();
+        assert!(res[0].depth_m.iter().all(|d| (0.3..=1.5).contains(d)));
+    }
+    // Converting twice is refused with the reason.
+    let again = init_from_sd2(
+        &tmp.join("didsee-2"),
+        &tmp.join("x"),
+        PromptTokens::Two,
+        ids,
+        1,
+    );
+    assert!(format!("{}", again.err().unwrap()).contains("in_channels is 12"));
+    let _ = std::fs::remove_dir_all(&tmp);
+}

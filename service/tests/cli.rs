@@ -14,6 +14,8 @@ fn every_command_has_help() {
         vec!["complete", "--help"],
         vec!["status", "--help"],
         vec!["bench", "transport", "--help"],
+        vec!["bench", "model", "--help"],
+        vec!["init-from-sd2", "--help"],
         vec!["demo", "--help"],
     ] {
         let out = didsee().args(&args).output().unwrap();

@@ -19,6 +19,8 @@ use didsee_service::daemon::respond::{handle, Scratch};
 pub enum BenchCommand {
     /// No-op round trip: iceoryx2 daemon vs in-process copies vs Unix socket.
     Transport(TransportArgs),
+    /// The DidSee model's time per stage (encode, UNet, decode) and per request.
+    Model(super::bench_model::ModelArgs),
 }
 
 #[derive(Args, Debug)]
@@ -39,6 +41,7 @@ pub struct TransportArgs {
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Transport(a) => transport(a),
+        BenchCommand::Model(a) => super::bench_model::run(a),
     }
 }
 

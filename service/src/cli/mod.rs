@@ -1,8 +1,10 @@
 //! Command-line surface: one module per subcommand.
 
 mod bench;
+mod bench_model;
 mod complete;
 mod demo;
+mod init;
 mod serve;
 mod status;
 
@@ -35,6 +37,9 @@ enum Command {
         #[arg(long, default_value = DEFAULT_SERVICE)]
         service: String,
     },
+    /// Turn a stock SD2 folder into a DidSee-shaped one (12-channel conv_in, task switcher,
+    /// zero-SNR scheduler, stored empty-prompt embedding).
+    InitFromSd2(init::InitArgs),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -55,6 +60,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Serve(a) => serve::run(a),
         Command::Complete(a) => complete::run(a),
         Command::Status { service } => status::run(&service),
+        Command::InitFromSd2(a) => init::run(a),
         Command::Bench(b) => bench::run(b),
         Command::Demo { out, backend } => demo::run(&out, &backend),
     }
