@@ -71,7 +71,11 @@ impl ClipTextEncoder {
                 ))
             }
         };
-        if config.num_attention_heads == 0 || config.hidden_size % config.num_attention_heads != 0 {
+        if config.num_attention_heads == 0
+            || !config
+                .hidden_size
+                .is_multiple_of(config.num_attention_heads)
+        {
             return Err(unsupported(
                 "text_encoder/config.json",
                 "num_attention_heads",
