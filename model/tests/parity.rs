@@ -308,3 +308,117 @@ fn init_from_sd2_converts_a_stock_folder() {
     assert!(format!("{}", again.err().unwrap()).contains("in_channels is 12"));
     let _ = std::fs::remove_dir_all(&tmp);
 }
+
+/// A copy of the tiny model folder with `edit` applied, loaded: the error text.
+fn load_error(edit: impl Fn(&Path)) -> String {
+    let src = fixtures().join("tiny-didsee");
+    let dir = std::env::temp_dir().join(format!(
+        "didsee-bad-{}-{}",
+        std::process::id(),
+        rand_suffix()
+    ));
+    for sub in ["", "unet", "vae", "scheduler"] {
+        std::fs::create_dir_all(dir.join(sub)).unwrap();
+        for e in std::fs::read_dir(src.join(sub)).unwrap() {
+            let e = e.unwrap();
+            if e.path().is_file() {
+                std::fs::copy(e.path(), dir.join(sub).join(e.file_name())).unwrap();
+            }
+        }
+    }
+    edit(&dir);
+    let err = DidSee::load(&dir, &Device::Cpu, &LoadOptions::default())
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
+    let _ = std::fs::remove_dir_all(&dir);
+    err
+}
+
+fn rand_suffix() -> u64 {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static N: AtomicU64 = AtomicU64::new(0);
+    N.fetch_add(1, Ordering::Relaxed)
+}
+
+#[test]
+fn bad_folders_are_clear_errors_naming_the_field_or_tensor() {
+    let weights = |dir: &Path, edit: &dyn Fn(&mut HashMap<String, Tensor>)| {
+        let p = dir.join("unet/diffusion_pytorch_model.safetensors");
+        let mut t = read_tensors(&p, &Device::Cpu).unwrap();
+        edit(&mut t);
+        candle_core::safetensors::save(&t, &p).unwrap();
+    };
+    let e = load_error(|d| {
+        weights(d, &|t| {
+            t.remove("mid_block.attentions.0.transformer_blocks.0.attn1.to_q.weight");
+        })
+    });
+    assert!(
+        e.contains("mid_block.attentions.0.transformer_blocks.0.attn1.to_q.weight"),
+        "{e}"
+    );
+    let e = load_error(|d| {
+        weights(d, &|t| {
+            t.insert(
+                "conv_in.weight".into(),
+                Tensor::zeros((16, 4, 3, 3), candle_core::DType::F32, &Device::Cpu).unwrap(),
+            );
+        })
+    });
+    assert!(e.contains("conv_in.weight") && e.contains("shape"), "{e}");
+    let e = load_error(|d| {
+        let p = d.join("unet/config.json");
+        let s = std::fs::read_to_string(&p)
+            .unwrap()
+            .replace("\"silu\"", "\"gelu\"");
+        std::fs::write(&p, s).unwrap();
+    });
+    assert!(e.contains("act_fn") && e.contains("silu"), "{e}");
+    let e = load_error(|d| {
+        let p = d.join("scheduler/scheduler_config.json");
+        let s = std::fs::read_to_string(&p)
+            .unwrap()
+            .replace("v_prediction", "epsilon");
+        std::fs::write(&p, s).unwrap();
+    });
+    assert!(
+        e.contains("prediction_type") && e.contains("v_prediction"),
+        "{e}"
+    );
+    let e =
+        load_error(|d| std::fs::remove_file(d.join("empty_prompt_embedding.safetensors")).unwrap());
+    assert!(e.contains("empty_prompt_embedding.safetensors"), "{e}");
+}
+
+#[test]
+fn multi_step_ddim_runs_and_differs_from_single_step() {
+    let dir = fixtures().join("tiny-didsee");
+    let one = DidSee::load(&dir, &Device::Cpu, &LoadOptions::default()).unwrap();
+    let four = DidSee::load(
+        &dir,
+        &Device::Cpu,
+        &LoadOptions {
+            steps: Some(4),
+            zero_snr: Some(false),
+        },
+    )
+    .unwrap();
+    let rgb = vec![90u8; 12 * 10 * 3];
+    let depth: Vec<f32> = (0..120).map(|i| 0.4 + i as f32 / 200.0).collect();
+    let f = FrameInput {
+        width: 12,
+        height: 10,
+        rgb: &rgb,
+        depth_m: &depth,
+        range_m: [0.3, 1.5],
+    };
+    let (a, _) = one.predict(&[f], false).unwrap();
+    let (b, _) = four.predict(&[f], false).unwrap();
+    assert!(b[0].depth_m.iter().all(|d| d.is_finite()));
+    assert!(a[0]
+        .depth_m
+        .iter()
+        .zip(&b[0].depth_m)
+        .any(|(x, y)| (x - y).abs() > 1e-4));
+}
