@@ -10,6 +10,7 @@
 
 pub mod backend;
 pub mod daemon;
+pub mod eval;
 pub mod fill;
 pub mod geometry;
 pub mod model_backend;

@@ -4,6 +4,7 @@ mod bench;
 mod bench_model;
 mod complete;
 mod demo;
+mod eval;
 mod init;
 mod serve;
 mod status;
@@ -37,6 +38,15 @@ enum Command {
         #[arg(long, default_value = DEFAULT_SERVICE)]
         service: String,
     },
+    /// Evaluate backends on a dataset (TransCG, ClearPose, DREDS, STD) and write reports.
+    Eval(Box<eval::EvalArgs>),
+    /// Write tiny example datasets in the exact TransCG, ClearPose, DREDS and STD layouts (for
+    /// trying `didsee eval` without the real data).
+    EvalExamples {
+        /// Output folder (gets transcg/, clearpose/, dreds/, std/).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Turn a stock SD2 folder into a DidSee-shaped one (12-channel conv_in, task switcher,
     /// zero-SNR scheduler, stored empty-prompt embedding).
     InitFromSd2(init::InitArgs),
@@ -60,7 +70,9 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Serve(a) => serve::run(a),
         Command::Complete(a) => complete::run(a),
         Command::Status { service } => status::run(&service),
+        Command::Eval(a) => eval::run(*a),
         Command::InitFromSd2(a) => init::run(a),
+        Command::EvalExamples { out } => eval::write_examples(&out),
         Command::Bench(b) => bench::run(b),
         Command::Demo { out, backend } => demo::run(&out, &backend),
     }
