@@ -210,7 +210,9 @@ impl DidSee {
 
         let t1 = Instant::now();
         let scale = self.vae.config.scaling_factor;
-        let latents = (self.vae.encode_mean(&images)? * scale)?;
+        // One image at a time through the VAE: its full-resolution activations dominate memory
+        // (an SD2 VAE at 320x240 needs several GB per image on CPU); the UNet stays batched.
+        let latents = (per_image(&images, |x| self.vae.encode_mean(x))? * scale)?;
         let (z_rgb, z_depth) = (latents.narrow(0, 0, n)?, latents.narrow(0, n, n)?);
         times.encode = t1.elapsed();
 
@@ -250,7 +252,7 @@ impl DidSee {
         } else {
             n
         };
-        let decoded = self.vae.decode(&(x0.narrow(0, 0, decode_n)? / scale)?)?;
+        let decoded = per_image(&(x0.narrow(0, 0, decode_n)? / scale)?, |z| self.vae.decode(z))?;
         let decoded = decoded.narrow(2, 0, h)?.narrow(3, 0, w)?.contiguous()?;
         let depth_n = decoded
             .narrow(0, 0, n)?
@@ -306,6 +308,14 @@ impl DidSee {
             })
             .collect()
     }
+}
+
+/// Applies `f` to each sample of the batch separately and stacks the results.
+fn per_image(batch: &Tensor, f: impl Fn(&Tensor) -> Result<Tensor>) -> Result<Tensor> {
+    let parts = (0..batch.dim(0)?)
+        .map(|i| f(&batch.narrow(0, i, 1)?))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(Tensor::cat(&parts, 0)?)
 }
 
 fn check_frame(f: &FrameInput<'_>, w: usize, h: usize) -> Result<()> {
