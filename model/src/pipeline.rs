@@ -120,17 +120,14 @@ impl DidSee {
             device,
         )?;
         let schedule = NoiseSchedule::from_config(&sched_config)?;
-        let steps = options.steps.unwrap_or(1);
-        schedule.timesteps(steps)?;
-        Ok(Self {
+        Self::from_parts(
             unet,
             vae,
             schedule,
             config,
             embedding,
-            steps,
-            device: device.clone(),
-        })
+            options.steps.unwrap_or(1),
+        )
     }
 
     /// Assembles a model from loaded parts (random-weight benchmarks, training).
@@ -252,7 +249,9 @@ impl DidSee {
         } else {
             n
         };
-        let decoded = per_image(&(x0.narrow(0, 0, decode_n)? / scale)?, |z| self.vae.decode(z))?;
+        let decoded = per_image(&(x0.narrow(0, 0, decode_n)? / scale)?, |z| {
+            self.vae.decode(z)
+        })?;
         let decoded = decoded.narrow(2, 0, h)?.narrow(3, 0, w)?.contiguous()?;
         let depth_n = decoded
             .narrow(0, 0, n)?

@@ -5,7 +5,7 @@
 use std::io::{BufRead, BufReader, Read, Write};
 use std::mem::MaybeUninit;
 use std::os::unix::net::{UnixListener, UnixStream};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
@@ -14,6 +14,8 @@ use didsee_client::{Client, Frame};
 use didsee_proto::{Limits, RequestHeader, ResponseHeader, ResponseView};
 use didsee_service::backend::NoopBackend;
 use didsee_service::daemon::respond::{handle, Scratch};
+
+use super::DaemonChild;
 
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
@@ -100,17 +102,7 @@ fn frame_data(w: u32, h: u32) -> (Vec<u8>, Vec<u16>) {
     (rgb, depth)
 }
 
-struct Daemon(Child);
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        let pid = nix::unistd::Pid::from_raw(self.0.id() as i32);
-        let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
-        let _ = self.0.wait();
-    }
-}
-
-fn start_daemon(service: &str, max_clients: usize) -> Result<Daemon> {
+fn start_daemon(service: &str, max_clients: usize) -> Result<DaemonChild> {
     let exe = std::env::current_exe()?;
     let mut child = Command::new(exe)
         .args(["serve", "--backend", "noop", "--service", service])
@@ -120,7 +112,7 @@ fn start_daemon(service: &str, max_clients: usize) -> Result<Daemon> {
         .spawn()
         .context("starting the daemon")?;
     let stdout = child.stdout.take().context("daemon stdout")?;
-    let daemon = Daemon(child);
+    let daemon = DaemonChild(child);
     for line in BufReader::new(stdout).lines() {
         if line?.contains("ready") {
             return Ok(daemon);

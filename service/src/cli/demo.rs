@@ -9,16 +9,7 @@ use anyhow::{bail, Context, Result};
 use didsee_service::output::{read_depth, write_depth_png_mm, write_rgb_png, DepthFile};
 use didsee_service::sample::tabletop;
 
-/// Kills the daemon child on every exit path.
-struct ChildGuard(std::process::Child);
-
-impl Drop for ChildGuard {
-    fn drop(&mut self) {
-        let pid = nix::unistd::Pid::from_raw(self.0.id() as i32);
-        let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
-        let _ = self.0.wait();
-    }
-}
+use super::DaemonChild;
 
 /// How far raw and completed depth are from the sample's ground truth, in millimetres.
 fn report_against_ground_truth(result: &Path, raw_mm: &[u16], gt_m: &[f32]) -> Result<()> {
@@ -61,7 +52,7 @@ pub fn run(out: &Path, backend: &str) -> Result<()> {
 
     let service = format!("didsee/demo-{}", std::process::id());
     println!("starting daemon (backend {backend}) on service '{service}'");
-    let mut daemon = ChildGuard(
+    let mut daemon = DaemonChild(
         Command::new(&exe)
             .args(["serve", "--backend", backend, "--service", &service])
             .stdout(Stdio::piped())

@@ -65,6 +65,17 @@ enum Command {
     },
 }
 
+/// A child `didsee serve` that gets SIGTERM (a clean shutdown) on every exit path.
+pub(crate) struct DaemonChild(pub std::process::Child);
+
+impl Drop for DaemonChild {
+    fn drop(&mut self) {
+        let pid = nix::unistd::Pid::from_raw(self.0.id() as i32);
+        let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+        let _ = self.0.wait();
+    }
+}
+
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Serve(a) => serve::run(a),
