@@ -50,8 +50,27 @@ pub fn random(
     scheduler: SchedulerConfig,
     device: &Device,
 ) -> Result<DidSee> {
+    // The VarMap creates the weights as `Var`s; a model built on Vars records the autograd graph
+    // of every forward pass and so keeps every activation alive (tens of GB for SD2 at
+    // 320x240). Build once to initialise, then again on plain, detached tensors, as a model
+    // loaded from files is.
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+    UNet::new(
+        vb.pp("unet"),
+        unet_config.clone(),
+        SelfAttentionMode::CrossTask,
+    )?;
+    Vae::new(vb.pp("vae"), vae_config.clone())?;
+    let tensors: std::collections::HashMap<String, Tensor> = varmap
+        .data()
+        .lock()
+        .map_err(|_| crate::ModelError::Invalid("weight map lock poisoned".into()))?
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+        .collect();
+    drop(varmap);
+    let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
     let cross_dim = unet_config.cross_attention_dim;
     let unet = UNet::new(vb.pp("unet"), unet_config, SelfAttentionMode::CrossTask)?;
     let vae = Vae::new(vb.pp("vae"), vae_config)?;
