@@ -207,8 +207,9 @@ impl DidSee {
 
         let t1 = Instant::now();
         let scale = self.vae.config.scaling_factor;
-        // One image at a time through the VAE: its full-resolution activations dominate memory
-        // (an SD2 VAE at 320x240 needs several GB per image on CPU); the UNet stays batched.
+        // One image at a time through the VAE: its full-resolution activations are the largest
+        // tensors of the pipeline, so the peak stays flat in the batch size; the UNet (small
+        // latents, most of the per-call overhead) stays batched.
         let latents = (per_image(&images, |x| self.vae.encode_mean(x))? * scale)?;
         let (z_rgb, z_depth) = (latents.narrow(0, 0, n)?, latents.narrow(0, n, n)?);
         times.encode = t1.elapsed();
