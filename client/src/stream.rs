@@ -12,44 +12,37 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 
 use crate::frame::{Completed, Frame};
-use crate::transport::{node, open_stream, CompletedService, EventService, FramesService, Ipc};
+use crate::transport::{Ipc, StreamServices};
 use crate::ClientError;
 
 /// Publishes camera frames on a topic the daemon (`didsee serve --stream TOPIC`) completes.
 pub struct FramePublisher {
     publisher: Publisher<Ipc, [u8], RequestHeader>,
     ready: Notifier<Ipc>,
-    _frames: FramesService,
-    _frames_ready: EventService,
-    _completed: CompletedService,
-    _completed_ready: EventService,
-    _node: Node<Ipc>,
+    _services: StreamServices,
     next_seq: u64,
 }
 
 impl FramePublisher {
     pub fn new(topic: &str) -> Result<Self, ClientError> {
-        let node = node("didsee-camera")?;
-        let (frames, frames_ready, completed, completed_ready) = open_stream(&node, topic)?;
-        let publisher = frames
+        let services = StreamServices::open("didsee-camera", topic)?;
+        let publisher = services
+            .frames
             .publisher_builder()
             .initial_max_slice_len(1)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .max_loaned_samples(2)
             .create()
             .map_err(|e| ClientError::transport("frame publisher", e))?;
-        let ready = frames_ready
+        let ready = services
+            .frames_ready
             .notifier_builder()
             .create()
             .map_err(|e| ClientError::transport("frame notifier", e))?;
         Ok(Self {
             publisher,
             ready,
-            _frames: frames,
-            _frames_ready: frames_ready,
-            _completed: completed,
-            _completed_ready: completed_ready,
-            _node: node,
+            _services: services,
             next_seq: 1,
         })
     }
@@ -89,11 +82,7 @@ impl FramePublisher {
 pub struct CompletedSubscriber {
     subscriber: Subscriber<Ipc, [u8], ResponseHeader>,
     ready: Listener<Ipc>,
-    _frames: FramesService,
-    _frames_ready: EventService,
-    _completed: CompletedService,
-    _completed_ready: EventService,
-    _node: Node<Ipc>,
+    _services: StreamServices,
 }
 
 /// A completed frame in shared memory, read in place.
@@ -123,24 +112,21 @@ impl CompletedFrame {
 
 impl CompletedSubscriber {
     pub fn new(topic: &str) -> Result<Self, ClientError> {
-        let node = node("didsee-subscriber")?;
-        let (frames, frames_ready, completed, completed_ready) = open_stream(&node, topic)?;
-        let subscriber = completed
+        let services = StreamServices::open("didsee-subscriber", topic)?;
+        let subscriber = services
+            .completed
             .subscriber_builder()
             .create()
             .map_err(|e| ClientError::transport("completed subscriber", e))?;
-        let ready = completed_ready
+        let ready = services
+            .completed_ready
             .listener_builder()
             .create()
             .map_err(|e| ClientError::transport("completed listener", e))?;
         Ok(Self {
             subscriber,
             ready,
-            _frames: frames,
-            _frames_ready: frames_ready,
-            _completed: completed,
-            _completed_ready: completed_ready,
-            _node: node,
+            _services: services,
         })
     }
 

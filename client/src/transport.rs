@@ -110,6 +110,30 @@ pub fn open_stream(
     Ok((frames, frames_ready, completed, completed_ready))
 }
 
+/// The services of a stream topic with the node that opened them, kept alive by a client-side
+/// stream port (field order is drop order: services before their node).
+pub struct StreamServices {
+    pub frames: FramesService,
+    pub frames_ready: EventService,
+    pub completed: CompletedService,
+    pub completed_ready: EventService,
+    _node: Node<Ipc>,
+}
+
+impl StreamServices {
+    pub fn open(node_name: &str, topic: &str) -> Result<Self, ClientError> {
+        let node = node(node_name)?;
+        let (frames, frames_ready, completed, completed_ready) = open_stream(&node, topic)?;
+        Ok(Self {
+            frames,
+            frames_ready,
+            completed,
+            completed_ready,
+            _node: node,
+        })
+    }
+}
+
 fn event(node: &Node<Ipc>, name: &str) -> Result<EventService, ClientError> {
     node.service_builder(&service_name(name)?)
         .event()
