@@ -2,12 +2,11 @@
 //! transformer block and the spatial transformer of the UNet, and the VAE's attention block.
 
 use candle_core::{Module, Tensor, D};
-use candle_nn::{
-    group_norm, layer_norm, linear, linear_no_bias, GroupNorm, LayerNorm, Linear, VarBuilder,
-};
+use candle_nn::{linear, linear_no_bias, Linear, VarBuilder};
 
 use crate::blocks::conv1x1;
 use crate::error::Result;
+use crate::layers::{group_norm, layer_norm, softmax_last_dim, GroupNorm, LayerNorm};
 
 /// Where a self-attention layer takes its keys and values from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -91,7 +90,7 @@ impl Attention {
         };
         let (k, v) = (self.split_heads(&k)?, self.split_heads(&v)?);
         let scores = (q.matmul(&k.t()?)? * self.scale)?;
-        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
+        let probs = softmax_last_dim(&scores)?;
         let out = probs.matmul(&v)?; // [B, H, N, D]
         let (b, h, n, d) = out.dims4()?;
         let out = out.transpose(1, 2)?.reshape((b, n, h * d))?;
@@ -167,7 +166,7 @@ impl BasicTransformerBlock {
 
 enum Projection {
     Linear(Linear),
-    Conv(candle_nn::Conv2d),
+    Conv(crate::layers::Conv2d),
 }
 
 /// diffusers `Transformer2DModel` (one transformer block, as in SD2).

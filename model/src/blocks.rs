@@ -1,7 +1,9 @@
 //! Convolutional building blocks shared by the UNet and the VAE.
 
 use candle_core::{Module, Tensor};
-use candle_nn::{conv2d, group_norm, linear, Conv2d, Conv2dConfig, GroupNorm, Linear, VarBuilder};
+use candle_nn::{linear, Conv2dConfig, Linear, VarBuilder};
+
+use crate::layers::{conv2d, group_norm, Conv2d, GroupNorm};
 
 use crate::error::Result;
 
@@ -17,11 +19,11 @@ fn conv3x3(
         stride,
         ..Default::default()
     };
-    Ok(conv2d(cin, cout, 3, cfg, vb)?)
+    conv2d(cin, cout, 3, cfg, vb)
 }
 
 pub fn conv1x1(vb: VarBuilder, cin: usize, cout: usize) -> Result<Conv2d> {
-    Ok(conv2d(cin, cout, 1, Default::default(), vb)?)
+    conv2d(cin, cout, 1, Default::default(), vb)
 }
 
 pub fn conv3(vb: VarBuilder, cin: usize, cout: usize) -> Result<Conv2d> {
@@ -66,12 +68,12 @@ impl ResnetBlock2D {
     }
 
     pub fn forward(&self, x: &Tensor, temb: Option<&Tensor>) -> Result<Tensor> {
-        let mut h = self.conv1.forward(&self.norm1.forward(x)?.silu()?)?;
+        let mut h = self.conv1.forward(&self.norm1.forward_silu(x)?)?;
         if let (Some(proj), Some(t)) = (&self.time_emb_proj, temb) {
             let t = proj.forward(&t.silu()?)?.unsqueeze(2)?.unsqueeze(3)?;
             h = h.broadcast_add(&t)?;
         }
-        let h = self.conv2.forward(&self.norm2.forward(&h)?.silu()?)?;
+        let h = self.conv2.forward(&self.norm2.forward_silu(&h)?)?;
         let skip = match &self.conv_shortcut {
             Some(c) => c.forward(x)?,
             None => x.clone(),
@@ -103,7 +105,7 @@ impl Downsample2D {
         } else {
             x.clone()
         };
-        Ok(self.conv.forward(&x)?)
+        self.conv.forward(&x)
     }
 }
 
@@ -124,6 +126,6 @@ impl Upsample2D {
     pub fn forward(&self, x: &Tensor, size: Option<(usize, usize)>) -> Result<Tensor> {
         let (_, _, h, w) = x.dims4()?;
         let (th, tw) = size.unwrap_or((2 * h, 2 * w));
-        Ok(self.conv.forward(&x.upsample_nearest2d(th, tw)?)?)
+        self.conv.forward(&x.upsample_nearest2d(th, tw)?)
     }
 }

@@ -8,7 +8,7 @@ use serde::Deserialize;
 use crate::error::{unsupported, Result};
 
 /// An int or a per-block list (diffusers accepts both for head counts).
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 #[serde(untagged)]
 pub enum PerBlock {
     One(usize),
@@ -47,7 +47,7 @@ fn default_act() -> String {
 }
 
 /// `unet/config.json` of a diffusers `UNet2DConditionModel`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 pub struct UNetConfig {
     pub in_channels: usize,
     pub out_channels: usize,
@@ -281,7 +281,7 @@ fn default_latent() -> usize {
 }
 
 /// `vae/config.json` of a diffusers `AutoencoderKL`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 pub struct VaeConfig {
     #[serde(default = "three")]
     pub in_channels: usize,
@@ -389,7 +389,7 @@ fn default_offset() -> usize {
 }
 
 /// `scheduler/scheduler_config.json` (DDIM).
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 pub struct SchedulerConfig {
     #[serde(default = "default_train_steps")]
     pub num_train_timesteps: usize,
@@ -454,7 +454,7 @@ impl SchedulerConfig {
 }
 
 /// How the target latent z_y is fed at inference (must match training).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum TargetInput {
     /// All zeros (E2E-FT style, deterministic).
@@ -474,7 +474,7 @@ fn default_embedding_file() -> String {
 }
 
 /// `didsee.json`: this project's settings that diffusers' files do not hold.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 pub struct DidSeeConfig {
     /// Run both tasks with the Lotus-style task switcher (class embedding).
     #[serde(default = "default_true")]

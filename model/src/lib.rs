@@ -13,9 +13,13 @@ pub mod convert;
 pub mod embeddings;
 pub mod error;
 pub mod folder;
+pub mod kernels;
+pub mod layers;
 pub mod pipeline;
 pub mod schedule;
 pub mod sd2;
+pub mod small;
+pub mod train;
 pub mod unet;
 pub mod vae;
 

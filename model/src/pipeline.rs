@@ -5,12 +5,13 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
 
 use crate::attention::SelfAttentionMode;
 use crate::config::{DidSeeConfig, SchedulerConfig, TargetInput, UNetConfig, VaeConfig};
 use crate::embeddings::TaskSwitcher;
 use crate::error::{ModelError, Result};
-use crate::folder::{read_embedding, read_json, weights};
+use crate::folder::ModelSource;
 use crate::schedule::NoiseSchedule;
 use crate::unet::UNet;
 use crate::vae::Vae;
@@ -61,6 +62,8 @@ pub struct DidSee {
     pub schedule: NoiseSchedule,
     pub config: DidSeeConfig,
     embedding: Tensor,
+    /// The VAE's weights as loaded (shared with its layers), for checks that they stay frozen.
+    vae_weights: std::collections::HashMap<String, Tensor>,
     steps: usize,
     device: Device,
 }
@@ -68,16 +71,26 @@ pub struct DidSee {
 impl DidSee {
     /// Loads a model folder (see [`crate::folder`]).
     pub fn load(dir: &Path, device: &Device, options: &LoadOptions) -> Result<Self> {
-        let unet_config: UNetConfig = read_json(&dir.join("unet/config.json"))?;
-        let vae_config: VaeConfig = read_json(&dir.join("vae/config.json"))?;
-        let mut sched_config: SchedulerConfig =
-            read_json(&dir.join("scheduler/scheduler_config.json"))?;
+        Self::load_from(ModelSource::Dir(dir), device, options, None)
+    }
+
+    /// Loads a model from a folder or from embedded files. With `trainable_unet`, the UNet's
+    /// weights become `Var`s of that map (for training) instead of plain tensors.
+    pub fn load_from(
+        src: ModelSource<'_>,
+        device: &Device,
+        options: &LoadOptions,
+        trainable_unet: Option<&VarMap>,
+    ) -> Result<Self> {
+        let unet_config: UNetConfig = src.json("unet/config.json")?;
+        let vae_config: VaeConfig = src.json("vae/config.json")?;
+        let mut sched_config: SchedulerConfig = src.json("scheduler/scheduler_config.json")?;
         if let Some(z) = options.zero_snr {
             sched_config.rescale_betas_zero_snr = z;
         }
-        let didsee_path = dir.join("didsee.json");
-        let config: DidSeeConfig = if didsee_path.exists() {
-            read_json(&didsee_path)?
+        let didsee_path = src.label("didsee.json");
+        let config: DidSeeConfig = if src.exists("didsee.json") {
+            src.json("didsee.json")?
         } else {
             DidSeeConfig::default()
         };
@@ -92,8 +105,24 @@ impl DidSee {
         } else {
             SelfAttentionMode::PerSample
         };
-        let (vb, _) = weights(dir, "unet", device)?;
-        let unet = UNet::new(vb, unet_config, mode)?;
+        let unet_file = src.weights_file("unet")?;
+        let unet_tensors = src.tensors(&unet_file, device)?;
+        let unet = match trainable_unet {
+            None => UNet::new(
+                VarBuilder::from_tensors(unet_tensors, DType::F32, device),
+                unet_config,
+                mode,
+            )?,
+            Some(varmap) => {
+                let unet = UNet::new(
+                    VarBuilder::from_varmap(varmap, DType::F32, device),
+                    unet_config,
+                    mode,
+                )?;
+                set_vars(varmap, &unet_tensors, &src.label(&unet_file))?;
+                unet
+            }
+        };
         if config.task_switcher != unet.has_task_switcher() {
             return Err(ModelError::Invalid(format!(
                 "{}: task_switcher is {} but unet/config.json {} a class embedding",
@@ -106,28 +135,33 @@ impl DidSee {
                 }
             )));
         }
-        let (vb, _) = weights(dir, "vae", device)?;
-        let vae = Vae::new(vb, vae_config)?;
+        let vae_tensors = src.tensors(&src.weights_file("vae")?, device)?;
+        let vae = Vae::new(
+            VarBuilder::from_tensors(vae_tensors.clone(), DType::F32, device),
+            vae_config,
+        )?;
         if unet.config.in_channels != 3 * vae.config.latent_channels {
             return Err(ModelError::Invalid(format!(
                 "unet/config.json: in_channels {} but a DidSee UNet takes rgb, depth and target latents: 3 x {} (run `didsee init-from-sd2` on a stock SD2 folder)",
                 unet.config.in_channels, vae.config.latent_channels
             )));
         }
-        let embedding = read_embedding(
-            &dir.join(&config.empty_prompt_embedding),
+        let embedding = src.embedding(
+            &config.empty_prompt_embedding,
             unet.config.cross_attention_dim,
             device,
         )?;
         let schedule = NoiseSchedule::from_config(&sched_config)?;
-        Self::from_parts(
+        let mut model = Self::from_parts(
             unet,
             vae,
             schedule,
             config,
             embedding,
             options.steps.unwrap_or(1),
-        )
+        )?;
+        model.vae_weights = vae_tensors;
+        Ok(model)
     }
 
     /// Assembles a model from loaded parts (random-weight benchmarks, training).
@@ -147,9 +181,24 @@ impl DidSee {
             schedule,
             config,
             embedding,
+            vae_weights: Default::default(),
             steps,
             device,
         })
+    }
+
+    /// The weights training must not change: `vae.*` as loaded, and `empty_prompt_embedding`.
+    pub fn frozen_tensors(&self) -> std::collections::HashMap<String, Tensor> {
+        let mut t: std::collections::HashMap<String, Tensor> = self
+            .vae_weights
+            .iter()
+            .map(|(k, v)| (format!("vae.{k}"), v.clone()))
+            .collect();
+        t.insert(
+            crate::folder::EMBEDDING_TENSOR.into(),
+            self.embedding.clone(),
+        );
+        t
     }
 
     pub fn device(&self) -> &Device {
@@ -206,42 +255,13 @@ impl DidSee {
         times.preprocess = t0.elapsed();
 
         let t1 = Instant::now();
-        let scale = self.vae.config.scaling_factor;
-        // One image at a time through the VAE: its full-resolution activations are the largest
-        // tensors of the pipeline, so the peak stays flat in the batch size; the UNet (small
-        // latents, most of the per-call overhead) stays batched.
-        let latents = (per_image(&images, |x| self.vae.encode_mean(x))? * scale)?;
+        let latents = self.encode(&images)?;
         let (z_rgb, z_depth) = (latents.narrow(0, 0, n)?, latents.narrow(0, n, n)?);
         times.encode = t1.elapsed();
 
         let t2 = Instant::now();
-        let tasks = if self.unet.has_task_switcher() { 2 } else { 1 };
-        let z_target = match self.config.target_input {
-            TargetInput::Zeros => z_rgb.zeros_like()?,
-            TargetInput::Noise => seeded_noise(z_rgb.dims(), &self.device)?,
-        };
-        let cond = Tensor::cat(&[&z_rgb, &z_depth], 1)?;
-        let cond = Tensor::cat(&vec![&cond; tasks], 0)?;
-        let labels = if tasks == 2 {
-            Some(TaskSwitcher::batch_labels(n, &self.device)?)
-        } else {
-            None
-        };
-        let context = self.embedding.repeat((tasks * n, 1, 1))?;
-        let mut z_t = Tensor::cat(&vec![&z_target; tasks], 0)?;
-        let timesteps = self.schedule.timesteps(self.steps)?;
-        let mut x0 = z_t.clone();
-        for &t in &timesteps {
-            let input = Tensor::cat(&[&cond, &z_t], 1)?;
-            let tt = Tensor::full(t as f32, tasks * n, &self.device)?;
-            let v = self.unet.forward(&input, &tt, labels.as_ref(), &context)?;
-            let (a, b) = self.schedule.coefficients(t);
-            // v-prediction: x0 = sqrt(ab) z_t - sqrt(1-ab) v (= -v at t = T-1 with zero SNR).
-            x0 = ((&z_t * a)? - (&v * b)?)?;
-            let eps = ((&v * a)? + (&z_t * b)?)?;
-            let (_, ab_prev) = self.schedule.previous(t, self.steps);
-            z_t = ((&x0 * ab_prev.sqrt())? + (eps * (1.0 - ab_prev).sqrt())?)?;
-        }
+        let tasks = self.tasks();
+        let x0 = self.denoise(&z_rgb, &z_depth)?;
         times.unet = t2.elapsed();
 
         let t3 = Instant::now();
@@ -250,9 +270,7 @@ impl DidSee {
         } else {
             n
         };
-        let decoded = per_image(&(x0.narrow(0, 0, decode_n)? / scale)?, |z| {
-            self.vae.decode(z)
-        })?;
+        let decoded = self.decode(&x0.narrow(0, 0, decode_n)?)?;
         let decoded = decoded.narrow(2, 0, h)?.narrow(3, 0, w)?.contiguous()?;
         let depth_n = decoded
             .narrow(0, 0, n)?
@@ -286,6 +304,64 @@ impl DidSee {
         Ok((out, times))
     }
 
+    /// How many task halves one UNet batch holds (2 with the task switcher: depth, semantic).
+    pub fn tasks(&self) -> usize {
+        if self.unet.has_task_switcher() {
+            2
+        } else {
+            1
+        }
+    }
+
+    /// UNet-scaled latents of images [B, 3, H, W] in [-1, 1] (posterior mean x scaling).
+    pub fn encode(&self, images: &Tensor) -> Result<Tensor> {
+        // One image at a time through the VAE: its full-resolution activations are the largest
+        // tensors of the pipeline, so the peak stays flat in the batch size; the UNet (small
+        // latents, most of the per-call overhead) stays batched.
+        Ok((per_image(images, |x| self.vae.encode_mean(x))? * self.vae.config.scaling_factor)?)
+    }
+
+    /// Images [B, 3, H, W] from UNet-scaled latents.
+    pub fn decode(&self, latents: &Tensor) -> Result<Tensor> {
+        let unscaled = (latents / self.vae.config.scaling_factor)?;
+        per_image(&unscaled, |z| self.vae.decode(z))
+    }
+
+    /// The predicted clean latents x0 of both tasks, `[tasks * n, C, h, w]` (depth half first),
+    /// from the scaled rgb and depth latents of `n` frames: the configured number of steps,
+    /// one by default (t = T-1, where zero terminal SNR makes x0 = -v).
+    pub fn denoise(&self, z_rgb: &Tensor, z_depth: &Tensor) -> Result<Tensor> {
+        let n = z_rgb.dim(0)?;
+        let tasks = self.tasks();
+        let z_target = match self.config.target_input {
+            TargetInput::Zeros => z_rgb.zeros_like()?,
+            TargetInput::Noise => seeded_noise(z_rgb.dims(), &self.device)?,
+        };
+        let cond = Tensor::cat(&[&z_rgb, &z_depth], 1)?;
+        let cond = Tensor::cat(&vec![&cond; tasks], 0)?;
+        let labels = if tasks == 2 {
+            Some(TaskSwitcher::batch_labels(n, &self.device)?)
+        } else {
+            None
+        };
+        let context = self.embedding.repeat((tasks * n, 1, 1))?;
+        let mut z_t = Tensor::cat(&vec![&z_target; tasks], 0)?;
+        let timesteps = self.schedule.timesteps(self.steps)?;
+        let mut x0 = z_t.clone();
+        for &t in &timesteps {
+            let input = Tensor::cat(&[&cond, &z_t], 1)?;
+            let tt = Tensor::full(t as f32, tasks * n, &self.device)?;
+            let v = self.unet.forward(&input, &tt, labels.as_ref(), &context)?;
+            let (a, b) = self.schedule.coefficients(t);
+            // v-prediction: x0 = sqrt(ab) z_t - sqrt(1-ab) v (= -v at t = T-1 with zero SNR).
+            x0 = ((&z_t * a)? - (&v * b)?)?;
+            let eps = ((&v * a)? + (&z_t * b)?)?;
+            let (_, ab_prev) = self.schedule.previous(t, self.steps);
+            z_t = ((&x0 * ab_prev.sqrt())? + (eps * (1.0 - ab_prev).sqrt())?)?;
+        }
+        Ok(x0)
+    }
+
     /// Class of each pixel of a decoded [3, H*W] image: the nearest palette colour.
     fn nearest_palette(&self, chw: &[f32], pixels: usize) -> Vec<u8> {
         let palette: Vec<[f32; 3]> = self
@@ -308,6 +384,43 @@ impl DidSee {
             })
             .collect()
     }
+}
+
+/// Copies loaded weights into the Vars a VarMap-built module created, refusing any name the
+/// file lacks or holds in another shape, or holds that the module does not use.
+fn set_vars(
+    varmap: &VarMap,
+    tensors: &std::collections::HashMap<String, Tensor>,
+    file: &Path,
+) -> Result<()> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| ModelError::Invalid("weight map lock poisoned".into()))?;
+    for (name, var) in data.iter() {
+        let t = tensors.get(name).ok_or_else(|| ModelError::File {
+            path: file.to_path_buf(),
+            message: format!("missing tensor `{name}`"),
+        })?;
+        if t.dims() != var.dims() {
+            return Err(ModelError::File {
+                path: file.to_path_buf(),
+                message: format!(
+                    "`{name}` has shape {:?}, expected {:?}",
+                    t.dims(),
+                    var.dims()
+                ),
+            });
+        }
+        var.set(t)?;
+    }
+    if let Some(extra) = tensors.keys().find(|k| !data.contains_key(*k)) {
+        return Err(ModelError::File {
+            path: file.to_path_buf(),
+            message: format!("tensor `{extra}` is not part of this architecture"),
+        });
+    }
+    Ok(())
 }
 
 /// Applies `f` to each sample of the batch separately and stacks the results.

@@ -2,7 +2,9 @@
 //! input, the task switcher added to the time embedding, and cross-task self-attention.
 
 use candle_core::{Module, Tensor};
-use candle_nn::{group_norm, Conv2d, GroupNorm, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::layers::{group_norm, Conv2d, GroupNorm};
 
 use crate::attention::{SelfAttentionMode, Transformer2D};
 use crate::blocks::{conv3, Downsample2D, ResnetBlock2D, Upsample2D};
@@ -259,7 +261,7 @@ impl UNet {
                 x = us.forward(&x, size)?;
             }
         }
-        let x = self.conv_norm_out.forward(&x)?.silu()?;
-        Ok(self.conv_out.forward(&x)?)
+        let x = self.conv_norm_out.forward_silu(&x)?;
+        self.conv_out.forward(&x)
     }
 }

@@ -1,13 +1,14 @@
 //! AutoencoderKL (diffusers layout): the encoder returns the posterior mean (no sampling),
 //! the decoder maps latents back to images.
 
-use candle_core::{Module, Tensor};
-use candle_nn::{group_norm, Conv2d, GroupNorm, VarBuilder};
+use candle_core::Tensor;
+use candle_nn::VarBuilder;
 
 use crate::attention::SpatialSelfAttention;
 use crate::blocks::{conv1x1, conv3, Downsample2D, ResnetBlock2D, Upsample2D};
 use crate::config::VaeConfig;
 use crate::error::Result;
+use crate::layers::{group_norm, Conv2d, GroupNorm};
 
 const VAE_EPS: f64 = 1e-6;
 
@@ -131,6 +132,14 @@ impl Vae {
     /// Posterior mean of `image` [B, 3, H, W] in [-1, 1] (H, W multiples of the downsampling
     /// factor), unscaled: multiply by `config.scaling_factor` for the UNet.
     pub fn encode_mean(&self, image: &Tensor) -> Result<Tensor> {
+        Ok(self
+            .encode_moments(image)?
+            .narrow(1, 0, self.config.latent_channels)?)
+    }
+
+    /// The posterior's mean and log-variance, `[B, 2 * latent, h, w]` in that order (training
+    /// samples from it and penalises its KL divergence).
+    pub fn encode_moments(&self, image: &Tensor) -> Result<Tensor> {
         let e = &self.encoder;
         let mut x = e.conv_in.forward(image)?;
         for (resnets, ds) in &e.down {
@@ -142,9 +151,8 @@ impl Vae {
             }
         }
         let x = e.mid.forward(&x)?;
-        let x = e.conv_out.forward(&e.norm_out.forward(&x)?.silu()?)?;
-        let moments = self.quant_conv.forward(&x)?;
-        Ok(moments.narrow(1, 0, self.config.latent_channels)?)
+        let x = e.conv_out.forward(&e.norm_out.forward_silu(&x)?)?;
+        self.quant_conv.forward(&x)
     }
 
     /// Image [B, 3, H, W] from unscaled latents [B, latent, h, w].
@@ -160,6 +168,6 @@ impl Vae {
                 x = us.forward(&x, None)?;
             }
         }
-        Ok(d.conv_out.forward(&d.norm_out.forward(&x)?.silu()?)?)
+        d.conv_out.forward(&d.norm_out.forward_silu(&x)?)
     }
 }

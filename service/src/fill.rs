@@ -70,6 +70,18 @@ pub fn fill_missing_depth(
     missing
 }
 
+/// Fills every NaN pixel with its nearest valid pixel's depth (TransCG's preprocessing);
+/// returns how many were filled. An image with no valid pixel stays all NaN.
+pub fn fill_nearest_depth(depth_m: &mut [f32], width: usize, height: usize) -> usize {
+    assert_eq!(depth_m.len(), width * height, "depth buffer size");
+    let missing = depth_m.iter().filter(|d| d.is_nan()).count();
+    if missing == 0 || missing == depth_m.len() {
+        return 0;
+    }
+    fill_nearest(depth_m, width, height);
+    missing
+}
+
 fn fill_nearest(depth_m: &mut [f32], w: usize, h: usize) {
     let mut site: Vec<u32> = depth_m
         .iter()

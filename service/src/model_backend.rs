@@ -11,7 +11,7 @@ use didsee_proto::{ColorEncoding, DepthRange};
 use tracing::info;
 
 use crate::backend::{Backend, BackendError, BackendInput, BackendOutput, BackendSpec};
-use crate::fill::{fill_missing_depth, FillMethod};
+use crate::fill::fill_nearest_depth;
 
 pub struct ModelBackend {
     model: DidSee,
@@ -77,6 +77,26 @@ impl ModelBackend {
     }
 }
 
+/// The depth the model sees for a raw sensor map in metres (NaN = missing): holes filled
+/// with the nearest valid depth, as in the paper. Training prepares its inputs with this same
+/// function, so the model is served exactly what it learned from.
+pub fn model_input_depth(
+    raw_m: &[f32],
+    width: usize,
+    height: usize,
+    range: DepthRange,
+) -> Vec<f32> {
+    let mut depth_m = raw_m.to_vec();
+    fill_nearest_depth(&mut depth_m, width, height);
+    // No valid pixel at all: the far end of the range is the least harmful prior.
+    for d in &mut depth_m {
+        if !d.is_finite() {
+            *d = range.max_m;
+        }
+    }
+    depth_m
+}
+
 /// Inputs the model takes: RGB order, holes filled, a range.
 struct Prepared {
     rgb: Vec<u8>,
@@ -99,20 +119,7 @@ impl ModelBackend {
             min_m: lo,
             max_m: hi,
         });
-        let mut depth_m = input.depth_m.to_vec();
-        fill_missing_depth(
-            &mut depth_m,
-            &rgb,
-            input.width,
-            input.height,
-            FillMethod::Nearest,
-        );
-        // No valid pixel at all: the far end of the range is the least harmful prior.
-        for d in &mut depth_m {
-            if !d.is_finite() {
-                *d = range.max_m;
-            }
-        }
+        let depth_m = model_input_depth(input.depth_m, input.width, input.height, range);
         Prepared {
             rgb,
             depth_m,

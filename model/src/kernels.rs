@@ -1,0 +1,191 @@
+//! CPU inference kernels for the small-channel layers candle 0.11 handles slowly.
+//!
+//! candle's CPU convolution is im2col + gemm with a single-threaded layout copy: at 8-32
+//! channels and full image resolution it reaches 2-3 GFLOP/s, and its GroupNorm makes five
+//! passes over memory. The embedded model's VAE spends almost all its time in exactly those
+//! layers, so they get direct kernels here. They are forward-only: [`crate::layers`] uses them
+//! when no gradient is being recorded and falls back to candle's differentiable ops otherwise.
+
+use rayon::prelude::*;
+
+/// Geometry of a square-kernel 2-D convolution.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvShape {
+    pub batch: usize,
+    pub cin: usize,
+    pub cout: usize,
+    pub height: usize,
+    pub width: usize,
+    pub kernel: usize,
+    pub stride: usize,
+    pub padding: usize,
+}
+
+impl ConvShape {
+    pub fn out_size(&self) -> (usize, usize) {
+        let o = |n: usize| (n + 2 * self.padding - self.kernel) / self.stride + 1;
+        (o(self.height), o(self.width))
+    }
+}
+
+/// Output channels computed together: each input value loaded is used this many times.
+const CO_BLOCK: usize = 4;
+/// Output columns per register tile.
+const X_BLOCK: usize = 8;
+/// Output rows per parallel task.
+const ROW_BLOCK: usize = 8;
+
+/// Direct convolution. `x` is [B, Cin, H, W], `weight` [Cout, Cin, k, k], output
+/// [B, Cout, Ho, Wo].
+///
+/// The input is copied once into zero-padded planes so the inner loop has no bounds
+/// branches; a tile of `CO_BLOCK` output channels x `X_BLOCK` columns stays in registers
+/// while it accumulates over every input channel and kernel tap. Tasks are
+/// (sample, channel block, row block); each fills its own buffer, scattered afterwards.
+pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
+    let (ho, wo) = s.out_size();
+    let (k, st) = (s.kernel, s.stride);
+    let hp = s.height + 2 * s.padding;
+    // Wide enough that a full tile past the last column still reads inside the buffer.
+    let wo_tiles = wo.div_ceil(X_BLOCK) * X_BLOCK;
+    let wp = (s.width + 2 * s.padding).max((wo_tiles - 1) * st + k);
+    let mut xp = vec![0f32; s.batch * s.cin * hp * wp];
+    for (src, dst) in x
+        .chunks_exact(s.height * s.width)
+        .zip(xp.chunks_exact_mut(hp * wp))
+    {
+        for (y, row) in src.chunks_exact(s.width).enumerate() {
+            let d = (y + s.padding) * wp + s.padding;
+            dst[d..d + s.width].copy_from_slice(row);
+        }
+    }
+    // Weights as [co_block][ci][ky][kx][CO_BLOCK], zero for channels past Cout.
+    let blocks = s.cout.div_ceil(CO_BLOCK);
+    let kk = k * k;
+    let mut wb = vec![0f32; blocks * s.cin * kk * CO_BLOCK];
+    for co in 0..s.cout {
+        for ci in 0..s.cin {
+            for t in 0..kk {
+                let (blk, lane) = (co / CO_BLOCK, co % CO_BLOCK);
+                wb[((blk * s.cin + ci) * kk + t) * CO_BLOCK + lane] =
+                    weight[(co * s.cin + ci) * kk + t];
+            }
+        }
+    }
+    let row_blocks = ho.div_ceil(ROW_BLOCK);
+    let tasks: Vec<(usize, usize, usize)> = (0..s.batch)
+        .flat_map(|b| (0..blocks).flat_map(move |cb| (0..row_blocks).map(move |rb| (b, cb, rb))))
+        .collect();
+    let tiles: Vec<Vec<f32>> = tasks
+        .par_iter()
+        .map(|&(b, cb, rb)| {
+            let (y0, y1) = (rb * ROW_BLOCK, ((rb + 1) * ROW_BLOCK).min(ho));
+            let mut tile = vec![0f32; CO_BLOCK * (y1 - y0) * wo];
+            let w_blk = &wb[cb * s.cin * kk * CO_BLOCK..(cb + 1) * s.cin * kk * CO_BLOCK];
+            let mut init = [0f32; CO_BLOCK];
+            for (lane, v) in init.iter_mut().enumerate() {
+                let co = cb * CO_BLOCK + lane;
+                if co < s.cout {
+                    *v = bias.map_or(0.0, |bv| bv[co]);
+                }
+            }
+            let x_b = &xp[b * s.cin * hp * wp..(b + 1) * s.cin * hp * wp];
+            for oy in y0..y1 {
+                for x0 in (0..wo).step_by(X_BLOCK) {
+                    let mut acc = [[0f32; X_BLOCK]; CO_BLOCK];
+                    for (lane, a) in acc.iter_mut().enumerate() {
+                        *a = [init[lane]; X_BLOCK];
+                    }
+                    for ci in 0..s.cin {
+                        let plane = &x_b[ci * hp * wp..(ci + 1) * hp * wp];
+                        for ky in 0..k {
+                            let row = &plane[(oy * st + ky) * wp..(oy * st + ky + 1) * wp];
+                            for kx in 0..k {
+                                let wv = &w_blk[((ci * kk) + ky * k + kx) * CO_BLOCK..][..CO_BLOCK];
+                                let mut xv = [0f32; X_BLOCK];
+                                if st == 1 {
+                                    xv.copy_from_slice(&row[x0 + kx..x0 + kx + X_BLOCK]);
+                                } else {
+                                    for (l, v) in xv.iter_mut().enumerate() {
+                                        *v = row[(x0 + l) * st + kx];
+                                    }
+                                }
+                                for (a, &w) in acc.iter_mut().zip(wv) {
+                                    for (al, &xl) in a.iter_mut().zip(&xv) {
+                                        *al += w * xl;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    let n = X_BLOCK.min(wo - x0);
+                    for (lane, a) in acc.iter().enumerate() {
+                        let at = (lane * (y1 - y0) + (oy - y0)) * wo + x0;
+                        tile[at..at + n].copy_from_slice(&a[..n]);
+                    }
+                }
+            }
+            tile
+        })
+        .collect();
+    let plane_out = ho * wo;
+    let mut out = vec![0f32; s.batch * s.cout * plane_out];
+    for (&(b, cb, rb), tile) in tasks.iter().zip(&tiles) {
+        let (y0, y1) = (rb * ROW_BLOCK, ((rb + 1) * ROW_BLOCK).min(ho));
+        let rows = (y1 - y0) * wo;
+        for lane in 0..CO_BLOCK {
+            let co = cb * CO_BLOCK + lane;
+            if co >= s.cout {
+                break;
+            }
+            let at = (b * s.cout + co) * plane_out + y0 * wo;
+            out[at..at + rows].copy_from_slice(&tile[lane * rows..(lane + 1) * rows]);
+        }
+    }
+    out
+}
+
+/// GroupNorm over [B, C, N] (N = spatial size), optionally followed by SiLU: one pass for the
+/// statistics (f64 sums) and one for the output, per (sample, group) task.
+#[allow(clippy::too_many_arguments)]
+pub fn group_norm(
+    x: &[f32],
+    batch: usize,
+    channels: usize,
+    spatial: usize,
+    groups: usize,
+    eps: f64,
+    weight: &[f32],
+    bias: &[f32],
+    silu: bool,
+) -> Vec<f32> {
+    let per_group = channels / groups;
+    let chunk = per_group * spatial;
+    let mut out = vec![0f32; batch * channels * spatial];
+    out.par_chunks_mut(chunk)
+        .zip(x.par_chunks(chunk))
+        .enumerate()
+        .for_each(|(bg, (o, xs))| {
+            let g = bg % groups;
+            let (mut sum, mut sq) = (0f64, 0f64);
+            for &v in xs {
+                sum += v as f64;
+                sq += (v as f64) * (v as f64);
+            }
+            let n = xs.len() as f64;
+            let mean = sum / n;
+            let var = (sq / n - mean * mean).max(0.0);
+            let rstd = 1.0 / (var + eps).sqrt();
+            for c in 0..per_group {
+                let ch = g * per_group + c;
+                let a = (rstd * weight[ch] as f64) as f32;
+                let b = (bias[ch] as f64 - mean * rstd * weight[ch] as f64) as f32;
+                let range = c * spatial..(c + 1) * spatial;
+                for (y, &v) in o[range.clone()].iter_mut().zip(&xs[range]) {
+                    let t = a * v + b;
+                    *y = if silu { t / (1.0 + (-t).exp()) } else { t };
+                }
+            }
+        });
+    out
+}

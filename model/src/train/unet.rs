@@ -1,0 +1,202 @@
+//! The paper's recipe for the UNet: t = T-1 for every sample, one step, x0 = -v (zero
+//! terminal SNR), decoded through the frozen VAE, L1 on valid ground-truth depth plus a
+//! weighted L1 on the semantic palette image. Only the UNet's weights are `Var`s.
+
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use candle_nn::VarMap;
+
+use crate::error::Result;
+use crate::folder::ModelSource;
+use crate::pipeline::{DidSee, LoadOptions};
+use crate::train::masked_l1;
+
+/// One training batch of `n` crops, all `[n, C, H, W]` with H, W multiples of 64.
+#[derive(Debug, Clone)]
+pub struct DepthBatch {
+    /// RGB in [-1, 1], 3 channels.
+    pub rgb: Tensor,
+    /// The hole-filled sensor depth, normalised into [-1, 1] by the model's range, 3 channels.
+    pub depth_in: Tensor,
+    /// Ground-truth depth, normalised the same way, 1 channel.
+    pub depth_gt: Tensor,
+    /// 1 where the ground truth is valid, else 0; 1 channel.
+    pub depth_valid: Tensor,
+    /// Class map as palette colours in [-1, 1], 3 channels.
+    pub semantic_gt: Tensor,
+    /// 1 where the class is known (not "ignore"), 1 channel.
+    pub semantic_valid: Tensor,
+}
+
+/// Losses of one batch: `total` carries the graph, the parts are for the log.
+pub struct StepLosses {
+    pub total: Tensor,
+    pub depth: f32,
+    pub semantic: f32,
+}
+
+pub struct UNetTrainer {
+    /// The model whose UNet weights are the Vars of `varmap`.
+    pub model: DidSee,
+    pub varmap: VarMap,
+    /// Weight of the semantic L1 term (the paper: 0.1).
+    pub semantic_weight: f64,
+}
+
+impl UNetTrainer {
+    pub fn load(src: ModelSource<'_>, device: &Device) -> Result<Self> {
+        let varmap = VarMap::new();
+        let model = DidSee::load_from(src, device, &LoadOptions::default(), Some(&varmap))?;
+        Ok(Self {
+            model,
+            varmap,
+            semantic_weight: 0.1,
+        })
+    }
+
+    pub fn losses(&self, batch: &DepthBatch) -> Result<StepLosses> {
+        let n = batch.rgb.dim(0)?;
+        // The VAE encoder is frozen and its inputs are data: no graph to record.
+        let latents = self
+            .model
+            .encode(&Tensor::cat(&[&batch.rgb, &batch.depth_in], 0)?)?
+            .detach();
+        let (z_rgb, z_depth) = (latents.narrow(0, 0, n)?, latents.narrow(0, n, n)?);
+        let x0 = self.model.denoise(&z_rgb, &z_depth)?;
+        let decoded = self.model.decode(&x0)?;
+        let depth_pred = decoded.narrow(0, 0, n)?.mean_keepdim(1)?;
+        let depth = masked_l1(&depth_pred, &batch.depth_gt, &batch.depth_valid)?;
+        if self.model.tasks() < 2 {
+            let d = depth.to_scalar::<f32>()?;
+            return Ok(StepLosses {
+                total: depth,
+                depth: d,
+                semantic: 0.0,
+            });
+        }
+        let semantic = masked_l1(
+            &decoded.narrow(0, n, n)?,
+            &batch.semantic_gt,
+            &batch.semantic_valid,
+        )?;
+        let (d, s) = (depth.to_scalar::<f32>()?, semantic.to_scalar::<f32>()?);
+        Ok(StepLosses {
+            total: (depth + (semantic * self.semantic_weight)?)?,
+            depth: d,
+            semantic: s,
+        })
+    }
+
+    /// The UNet weights under diffusers' names, loadable as `unet/diffusion_pytorch_model.safetensors`.
+    pub fn save_unet(&self, path: &Path) -> Result<()> {
+        self.varmap.save(path)?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::named_vars;
+    use crate::train::optim::{AdamW, AdamWConfig};
+    use candle_core::DType;
+
+    fn tiny() -> std::path::PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/tiny-didsee")
+    }
+
+    fn batch(dev: &Device) -> DepthBatch {
+        let (n, h, w) = (2, 16, 16);
+        let ramp: Vec<f32> = (0..n * h * w)
+            .map(|i| ((i % w) as f32 / w as f32) * 1.6 - 0.8)
+            .collect();
+        let gt = Tensor::from_vec(ramp, (n, 1, h, w), dev).unwrap();
+        let rgb = Tensor::randn(0f32, 0.5, (n, 3, h, w), dev).unwrap();
+        let mut valid = vec![1f32; n * h * w];
+        valid[..w].iter_mut().for_each(|v| *v = 0.0);
+        let sem = Tensor::randn(0f32, 0.5, (n, 3, h, w), dev)
+            .unwrap()
+            .clamp(-1f32, 1f32)
+            .unwrap();
+        DepthBatch {
+            rgb,
+            depth_in: (gt.repeat((1, 3, 1, 1)).unwrap() * 0.5).unwrap(),
+            depth_gt: gt,
+            depth_valid: Tensor::from_vec(valid, (n, 1, h, w), dev).unwrap(),
+            semantic_gt: sem,
+            semantic_valid: Tensor::ones((n, 1, h, w), DType::F32, dev).unwrap(),
+        }
+    }
+
+    #[test]
+    fn every_trainable_parameter_gets_a_nonzero_gradient() {
+        let dev = Device::Cpu;
+        let dir = tiny();
+        let t = UNetTrainer::load(ModelSource::Dir(&dir), &dev).unwrap();
+        let vars = named_vars(&t.varmap).unwrap();
+        assert!(vars.len() > 50, "{} vars", vars.len());
+        let grads = t.losses(&batch(&dev)).unwrap().total.backward().unwrap();
+        let mut bad = Vec::new();
+        for (name, v) in &vars {
+            match grads.get(v.as_tensor()) {
+                None => bad.push(format!("{name}: none")),
+                Some(g) => {
+                    let s: f32 = g.abs().unwrap().sum_all().unwrap().to_scalar().unwrap();
+                    if s == 0.0 || !s.is_finite() {
+                        bad.push(format!("{name}: {s}"));
+                    }
+                }
+            }
+        }
+        assert!(
+            bad.is_empty(),
+            "{} of {} without gradient: {bad:?}",
+            bad.len(),
+            vars.len()
+        );
+    }
+
+    #[test]
+    fn overfitting_lowers_the_loss_and_leaves_frozen_weights_bit_identical() {
+        let dev = Device::Cpu;
+        let dir = tiny();
+        let t = UNetTrainer::load(ModelSource::Dir(&dir), &dev).unwrap();
+        let frozen_before = ModelSource::Dir(&dir)
+            .tensors("vae/diffusion_pytorch_model.safetensors", &dev)
+            .unwrap();
+        let b = batch(&dev);
+        let cfg = AdamWConfig {
+            lr: 2e-3,
+            ..Default::default()
+        };
+        let mut opt = AdamW::new(named_vars(&t.varmap).unwrap(), cfg).unwrap();
+        let first = t.losses(&b).unwrap();
+        let (d0, s0) = (first.depth, first.semantic);
+        opt.update(&first.total.backward().unwrap()).unwrap();
+        let mut last = (d0, s0);
+        for _ in 0..30 {
+            let l = t.losses(&b).unwrap();
+            last = (l.depth, l.semantic);
+            opt.update(&l.total.backward().unwrap()).unwrap();
+        }
+        assert!(last.0 < 0.5 * d0, "depth L1 {d0} -> {}", last.0);
+        assert!(last.1 < s0, "semantic L1 {s0} -> {}", last.1);
+
+        // The VAE the model holds still has the file's exact bits.
+        let after = t.model.frozen_tensors();
+        for (name, w) in &frozen_before {
+            let a: Vec<f32> = w.flatten_all().unwrap().to_vec1().unwrap();
+            let b: Vec<f32> = after[&format!("vae.{name}")]
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            assert!(
+                a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "{name} changed"
+            );
+        }
+        assert_eq!(frozen_before.len() + 1, after.len());
+    }
+}

@@ -1,0 +1,160 @@
+//! The small AutoencoderKL of the embedded model: reconstruction L1 plus a small KL term
+//! towards N(0, 1), on RGB, depth and palette images alike (the one VAE encodes all three).
+
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+
+use crate::config::VaeConfig;
+use crate::error::{ModelError, Result};
+use crate::folder::ModelSource;
+use crate::vae::Vae;
+
+pub struct VaeLosses {
+    pub total: Tensor,
+    pub reconstruction: f32,
+    pub kl: f32,
+}
+
+pub struct VaeTrainer {
+    pub vae: Vae,
+    pub varmap: VarMap,
+    /// Weight of the KL term (small: the latents must stay informative, just bounded).
+    pub kl_weight: f64,
+}
+
+impl VaeTrainer {
+    /// Fresh weights (candle's default initialisers) for `config`.
+    pub fn new(config: VaeConfig, device: &Device) -> Result<Self> {
+        let varmap = VarMap::new();
+        let vae = Vae::new(VarBuilder::from_varmap(&varmap, DType::F32, device), config)?;
+        Ok(Self {
+            vae,
+            varmap,
+            kl_weight: 1e-6,
+        })
+    }
+
+    /// Continues from a model folder's `vae/` (for `--resume`).
+    pub fn load(src: ModelSource<'_>, device: &Device) -> Result<Self> {
+        let config: VaeConfig = src.json("vae/config.json")?;
+        let t = Self::new(config, device)?;
+        let file = src.weights_file("vae")?;
+        let tensors = src.tensors(&file, device)?;
+        let data = t
+            .varmap
+            .data()
+            .lock()
+            .map_err(|_| ModelError::Invalid("weight map lock poisoned".into()))?;
+        for (name, var) in data.iter() {
+            let w = tensors.get(name).ok_or_else(|| ModelError::File {
+                path: src.label(&file),
+                message: format!("missing tensor `{name}`"),
+            })?;
+            var.set(w)?;
+        }
+        drop(data);
+        Ok(t)
+    }
+
+    /// `images` [B, 3, H, W] in [-1, 1]; `noise` like the latent moments' first half
+    /// (N(0, 1), drawn by the caller so a run is reproducible).
+    pub fn losses(&self, images: &Tensor, noise: &Tensor) -> Result<VaeLosses> {
+        let lat = self.vae.config.latent_channels;
+        let moments = self.vae.encode_moments(images)?;
+        let mean = moments.narrow(1, 0, lat)?;
+        let logvar = moments.narrow(1, lat, lat)?.clamp(-30f32, 20f32)?;
+        let z = (&mean + (logvar.affine(0.5, 0.0)?.exp()? * noise)?)?;
+        let recon = self.vae.decode(&z)?;
+        let reconstruction = (recon - images)?.abs()?.mean_all()?;
+        let kl = ((mean.sqr()? + logvar.exp()?)? - 1.0)?
+            .sub(&logvar)?
+            .affine(0.5, 0.0)?
+            .mean_all()?;
+        let (r, k) = (reconstruction.to_scalar::<f32>()?, kl.to_scalar::<f32>()?);
+        Ok(VaeLosses {
+            total: (reconstruction + (kl * self.kl_weight)?)?,
+            reconstruction: r,
+            kl: k,
+        })
+    }
+
+    /// Writes `vae/config.json` and `vae/diffusion_pytorch_model.safetensors` under `dir`.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        let vae_dir = dir.join("vae");
+        std::fs::create_dir_all(&vae_dir).map_err(|e| ModelError::File {
+            path: vae_dir.clone(),
+            message: format!("cannot create: {e}"),
+        })?;
+        let json = serde_json::to_string_pretty(&self.vae.config)
+            .map_err(|e| ModelError::Invalid(format!("vae config: {e}")))?;
+        let cfg = vae_dir.join("config.json");
+        std::fs::write(&cfg, json).map_err(|e| ModelError::File {
+            path: cfg,
+            message: format!("cannot write: {e}"),
+        })?;
+        self.varmap
+            .save(vae_dir.join("diffusion_pytorch_model.safetensors"))?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::named_vars;
+    use crate::train::optim::{AdamW, AdamWConfig};
+
+    fn config() -> VaeConfig {
+        serde_json::from_str(
+            r#"{"block_out_channels": [8, 16], "layers_per_block": 1, "norm_num_groups": 4,
+                "latent_channels": 4}"#,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn vae_training_reduces_reconstruction_error_and_round_trips_through_its_folder() {
+        let dev = Device::Cpu;
+        let t = VaeTrainer::new(config(), &dev).unwrap();
+        let vars = named_vars(&t.varmap).unwrap();
+        let x = Tensor::randn(0f32, 0.5, (2, 3, 16, 16), &dev)
+            .unwrap()
+            .clamp(-1f32, 1f32)
+            .unwrap();
+        let noise = Tensor::zeros((2, 4, 8, 8), DType::F32, &dev).unwrap();
+        let g = t.losses(&x, &noise).unwrap().total.backward().unwrap();
+        for (name, v) in &vars {
+            let s: f32 = g
+                .get(v.as_tensor())
+                .unwrap_or_else(|| panic!("{name}: no gradient"))
+                .abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar()
+                .unwrap();
+            assert!(s > 0.0, "{name}: zero gradient");
+        }
+        let cfg = AdamWConfig {
+            lr: 3e-3,
+            weight_decay: 0.0,
+            ..Default::default()
+        };
+        let mut opt = AdamW::new(vars, cfg).unwrap();
+        let r0 = t.losses(&x, &noise).unwrap().reconstruction;
+        for _ in 0..40 {
+            let l = t.losses(&x, &noise).unwrap();
+            opt.update(&l.total.backward().unwrap()).unwrap();
+        }
+        let r1 = t.losses(&x, &noise).unwrap().reconstruction;
+        assert!(r1 < 0.7 * r0, "reconstruction L1 {r0} -> {r1}");
+
+        let dir = tempfile::tempdir().unwrap();
+        t.save(dir.path()).unwrap();
+        let back = VaeTrainer::load(ModelSource::Dir(dir.path()), &dev).unwrap();
+        let r2 = back.losses(&x, &noise).unwrap().reconstruction;
+        assert!((r1 - r2).abs() < 1e-6, "{r1} vs {r2} after reload");
+    }
+}
