@@ -6,7 +6,8 @@
 //! - [`daemon`]: the iceoryx2 server loop;
 //! - [`geometry`]: pinhole back-projection;
 //! - [`output`]: the files `didsee complete` writes (PNG mm, NPY metres, PLY, JSON);
-//! - [`sample`]: the built-in synthetic frame the demo completes.
+//! - [`sample`]: the built-in synthetic frame the demo completes;
+//! - [`synth`]: the synthetic RGB-D dataset generator behind `didsee synth`.
 
 pub mod backend;
 pub mod daemon;
@@ -16,3 +17,4 @@ pub mod geometry;
 pub mod model_backend;
 pub mod output;
 pub mod sample;
+pub mod synth;

@@ -8,6 +8,7 @@ mod eval;
 mod init;
 mod serve;
 mod status;
+mod synth;
 
 use std::path::PathBuf;
 
@@ -47,6 +48,10 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Generate a deterministic synthetic RGB-D dataset (tabletop scenes with diffuse,
+    /// transparent and specular objects, a simulated active-stereo sensor, GT depth and class
+    /// maps) in the layout of docs/synthetic.md.
+    Synth(synth::SynthArgs),
     /// Turn a stock SD2 folder into a DidSee-shaped one (12-channel conv_in, task switcher,
     /// zero-SNR scheduler, stored empty-prompt embedding).
     InitFromSd2(init::InitArgs),
@@ -83,6 +88,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Status { service } => status::run(&service),
         Command::Eval(a) => eval::run(*a),
         Command::InitFromSd2(a) => init::run(a),
+        Command::Synth(a) => synth::run(a),
         Command::EvalExamples { out } => eval::write_examples(&out),
         Command::Bench(b) => bench::run(b),
         Command::Demo { out, backend } => demo::run(&out, &backend),

@@ -1,0 +1,217 @@
+//! `didsee synth`: a deterministic synthetic RGB-D generator in the spirit of DREDS. Tabletop
+//! scenes (a textured table and wall, 1 to 6 boxes, cylinders, spheres and cones, each diffuse,
+//! transparent or specular) are ray cast by hand; a simulated active-stereo sensor gives the
+//! raw depth (noise growing as z^2, quantisation, holes at depth edges and dropouts, the
+//! background's depth through glass, holes and wrong depth on metal).
+//!
+//! - [`scene`]: the random scene of a frame; [`raytrace`]: intersections and shading;
+//! - [`sensor`]: the raw-depth model; [`layout`]: the files, as `didsee eval` reads them;
+//! - [`rng`]: the per-frame random stream (frame `i` depends only on the seed and `i`, so
+//!   frames are generated in parallel and any one regenerates alone: same seed, count and
+//!   size give byte-identical files).
+
+pub mod layout;
+pub mod raytrace;
+pub mod rng;
+pub mod scene;
+pub mod sensor;
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use crate::eval::sample::CLASS_NAMES;
+use crate::eval::Intrinsics;
+use layout::{DatasetInfo, IntrinsicsJson};
+use rng::Rng;
+use scene::Scene;
+
+/// The dataset's depth range, metres: GT lies inside (the scene is built so).
+pub const DEPTH_RANGE_M: [f32; 2] = [0.3, 1.5];
+pub const MAX_SIDE: usize = 4096;
+/// Frame names have six digits.
+pub const MAX_COUNT: usize = 1_000_000;
+
+#[derive(Debug, thiserror::Error)]
+pub enum SynthError {
+    #[error("{flag} {value}: {allowed}")]
+    Argument {
+        flag: &'static str,
+        value: String,
+        allowed: String,
+    },
+    #[error("{}: cannot write: {reason}", path.display())]
+    Write { path: PathBuf, reason: String },
+}
+
+/// What to generate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SynthConfig {
+    pub seed: u64,
+    pub count: usize,
+    pub width: usize,
+    pub height: usize,
+}
+
+impl SynthConfig {
+    /// Checks the arguments; errors name the command-line flag and the allowed values.
+    pub fn validate(&self) -> Result<(), SynthError> {
+        if !(1..=MAX_COUNT).contains(&self.count) {
+            return Err(SynthError::Argument {
+                flag: "--count",
+                value: self.count.to_string(),
+                allowed: format!("must be 1..={MAX_COUNT} frames"),
+            });
+        }
+        for (flag, v) in [("--width", self.width), ("--height", self.height)] {
+            if !(8..=MAX_SIDE).contains(&v) || v % 8 != 0 {
+                return Err(SynthError::Argument {
+                    flag,
+                    value: v.to_string(),
+                    allowed: format!("must be a multiple of 8 in 8..={MAX_SIDE} pixels"),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The camera of every frame: fx = fy = 0.9375 W (300 px at 320 wide, a RealSense-like
+    /// field of view), principal point at the image centre.
+    pub fn intrinsics(&self) -> Intrinsics {
+        let f = self.width as f32 * 0.9375;
+        Intrinsics {
+            fx: f,
+            fy: f,
+            cx: self.width as f32 * 0.5 - 0.5,
+            cy: self.height as f32 * 0.5 - 0.5,
+        }
+    }
+
+    /// `dataset.json` for this configuration.
+    pub fn info(&self) -> DatasetInfo {
+        let k = self.intrinsics();
+        DatasetInfo {
+            format: layout::FORMAT.into(),
+            version: layout::VERSION,
+            seed: self.seed,
+            count: self.count,
+            width: self.width,
+            height: self.height,
+            intrinsics: IntrinsicsJson {
+                fx: k.fx.into(),
+                fy: k.fy.into(),
+                cx: k.cx.into(),
+                cy: k.cy.into(),
+            },
+            depth_range_m: DEPTH_RANGE_M.map(f64::from),
+            depth_scale_m: layout::DEPTH_SCALE_M,
+            classes: CLASS_NAMES.iter().map(|s| s.to_string()).collect(),
+            generator: format!("didsee {}", env!("CARGO_PKG_VERSION")),
+        }
+    }
+}
+
+/// One generated frame, row-major `width * height`.
+#[derive(Debug, Clone)]
+pub struct Frame {
+    pub index: usize,
+    pub width: usize,
+    pub height: usize,
+    /// 8-bit RGB.
+    pub rgb: Vec<u8>,
+    /// Simulated sensor depth, metres, NaN = no depth.
+    pub raw_m: Vec<f32>,
+    /// True first-surface depth, metres, NaN = nothing hit.
+    pub gt_m: Vec<f32>,
+    /// Class ids into [`CLASS_NAMES`].
+    pub class: Vec<u8>,
+    /// What `NNNNNN_meta.json` holds.
+    pub meta: serde_json::Value,
+}
+
+fn srgb(c: f32) -> u8 {
+    (c.clamp(0.0, 1.0).powf(1.0 / 2.2) * 255.0).round() as u8
+}
+
+/// Frame `index` of the dataset with `cfg`'s seed and size (the count does not matter).
+pub fn render_frame(cfg: &SynthConfig, index: usize) -> Frame {
+    let mut rng = Rng::for_frame(cfg.seed, index as u64);
+    let scene = Scene::random(&mut rng, cfg.width, cfg.height, cfg.intrinsics());
+    let r = scene.render();
+    let raw_m = sensor::simulate(&scene, &r.sensor_m, &mut rng);
+    Frame {
+        index,
+        width: cfg.width,
+        height: cfg.height,
+        rgb: r
+            .colour
+            .iter()
+            .flat_map(|c| [srgb(c.x), srgb(c.y), srgb(c.z)])
+            .collect(),
+        raw_m,
+        gt_m: r.gt_m,
+        class: r.class,
+        meta: layout::frame_meta(index, &scene),
+    }
+}
+
+/// Generates the dataset into `out` with `workers` threads (at least 1); `progress` gets the
+/// number of frames written so far. `dataset.json` is written last.
+pub fn generate(
+    cfg: &SynthConfig,
+    out: &Path,
+    workers: usize,
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<DatasetInfo, SynthError> {
+    cfg.validate()?;
+    if workers == 0 {
+        return Err(SynthError::Argument {
+            flag: "--jobs",
+            value: "0".into(),
+            allowed: "must be at least 1 worker thread".into(),
+        });
+    }
+    std::fs::create_dir_all(out).map_err(|e| SynthError::Write {
+        path: out.to_path_buf(),
+        reason: format!("cannot create the output folder: {e}"),
+    })?;
+    let next = AtomicUsize::new(0);
+    let done = AtomicUsize::new(0);
+    let failed = AtomicBool::new(false);
+    let first_error: Mutex<Option<(usize, SynthError)>> = Mutex::new(None);
+    std::thread::scope(|s| {
+        for _ in 0..workers.min(cfg.count) {
+            s.spawn(|| loop {
+                if failed.load(Ordering::Relaxed) {
+                    return;
+                }
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                if i >= cfg.count {
+                    return;
+                }
+                let frame = render_frame(cfg, i);
+                if let Err(e) = layout::write_frame(out, &frame) {
+                    failed.store(true, Ordering::Relaxed);
+                    if let Ok(mut slot) = first_error.lock() {
+                        // Report the lowest failing frame, whichever thread got there first.
+                        if slot.as_ref().is_none_or(|(j, _)| i < *j) {
+                            *slot = Some((i, e));
+                        }
+                    }
+                    return;
+                }
+                progress(done.fetch_add(1, Ordering::Relaxed) + 1);
+            });
+        }
+    });
+    let error = first_error.into_inner().unwrap_or_else(|p| p.into_inner());
+    if let Some((_, e)) = error {
+        return Err(e);
+    }
+    let info = cfg.info();
+    layout::write_json(&out.join(layout::DATASET_JSON), &info)?;
+    Ok(info)
+}
+
+#[cfg(test)]
+mod tests;
