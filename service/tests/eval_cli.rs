@@ -130,7 +130,10 @@ fn eval_errors_name_the_problem() {
     let e = run(&["--dataset", "clearpose", "--empty-mask", "zero"]);
     assert!(e.contains("skip or perfect"), "{e}");
     let e = run(&["--dataset", "synthetic"]);
-    assert!(e.contains("not defined yet"), "{e}");
+    assert!(
+        e.contains("not a synthetic root") && e.contains("dataset.json"),
+        "{e}"
+    );
 }
 
 #[test]

@@ -14,8 +14,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
-    /// Dataset layout: transcg, clearpose, dreds, std (synthetic: once the data generator's
-    /// layout exists).
+    /// Dataset layout: transcg, clearpose, dreds, std, synthetic (a folder `didsee synth`
+    /// wrote).
     #[arg(long)]
     dataset: String,
     /// Dataset root folder, laid out as the dataset's release ships it.
@@ -24,6 +24,7 @@ pub struct EvalArgs {
     /// Split. TransCG: test (default), train. ClearPose: test (default: the six test splits),
     /// heavy_occlusion, new_background, opaque_distractor, translucent_cover, non_planar,
     /// filled_liquid, train, all. DREDS / STD: a sub-folder of the root (default: the root).
+    /// Synthetic: none (each generated folder is one set).
     #[arg(long)]
     split: Option<String>,
     /// TransCG camera: d435, l515 or both (default).

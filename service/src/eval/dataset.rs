@@ -5,7 +5,7 @@ use std::path::Path;
 
 use didsee_proto::DepthRange;
 
-use super::{clearpose, dreds, transcg, EvalError, Sample};
+use super::{clearpose, dreds, synthetic, transcg, EvalError, Sample};
 
 /// The names `--dataset` accepts.
 pub const DATASETS: &str = "transcg, clearpose, dreds, std, synthetic";
@@ -59,15 +59,7 @@ pub fn open(name: &str, root: &Path, opts: &OpenOptions) -> Result<Box<dyn Datas
         "clearpose" => Box::new(clearpose::ClearPose::open(root, opts)?),
         "dreds" => Box::new(dreds::Dreds::open(root, dreds::Variant::Dreds, opts)?),
         "std" => Box::new(dreds::Dreds::open(root, dreds::Variant::Std, opts)?),
-        // The data-generator issue defines this layout; its reader goes in eval/synthetic.rs
-        // and is opened here. Guessing a layout now would only have to be undone.
-        "synthetic" => {
-            return Err(EvalError::Options(
-                "--dataset synthetic: the synthetic data generator's layout is not defined yet \
-                 (the data-generator issue); evaluate it once that issue lands"
-                    .into(),
-            ))
-        }
+        "synthetic" => Box::new(synthetic::Synthetic::open(root, opts)?),
         _ => {
             return Err(EvalError::Options(format!(
                 "--dataset {name}: expected one of {DATASETS}"

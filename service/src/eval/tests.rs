@@ -118,7 +118,10 @@ fn wrong_layouts_say_what_was_expected() {
     let e = err_text(open("nope", dir.path(), &opts(None)));
     assert!(e.contains(DATASETS), "{e}");
     let e = err_text(open("synthetic", dir.path(), &opts(None)));
-    assert!(e.contains("not defined yet"), "{e}");
+    assert!(
+        e.contains("not a synthetic root") && e.contains("dataset.json"),
+        "{e}"
+    );
     let e = err_text(open("transcg", &dir.path().join("absent"), &opts(None)));
     assert!(e.contains("absent") && e.contains("missing"), "{e}");
 }
