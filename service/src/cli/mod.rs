@@ -39,7 +39,8 @@ enum Command {
         #[arg(long, default_value = DEFAULT_SERVICE)]
         service: String,
     },
-    /// Evaluate backends on a dataset (TransCG, ClearPose, DREDS, STD) and write reports.
+    /// Evaluate backends on a dataset (TransCG, ClearPose, DREDS, STD, didsee synth's) and
+    /// write reports.
     Eval(Box<eval::EvalArgs>),
     /// Write tiny example datasets in the exact TransCG, ClearPose, DREDS and STD layouts (for
     /// trying `didsee eval` without the real data).

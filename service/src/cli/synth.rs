@@ -10,7 +10,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Args, Debug)]
 pub struct SynthArgs {
-    /// Output folder (created; files of an earlier run with the same names are overwritten).
+    /// Output folder (created; an earlier run's files with the same names are overwritten, and
+    /// frames beyond --count are ignored by readers).
     #[arg(long)]
     out: PathBuf,
     /// Number of frames, 1..=1000000.

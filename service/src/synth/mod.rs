@@ -156,7 +156,8 @@ pub fn render_frame(cfg: &SynthConfig, index: usize) -> Frame {
 }
 
 /// Generates the dataset into `out` with `workers` threads (at least 1); `progress` gets the
-/// number of frames written so far. `dataset.json` is written last.
+/// number of frames written so far. An existing `dataset.json` is removed first and the new one
+/// written last, so an interrupted run leaves no folder that looks complete.
 pub fn generate(
     cfg: &SynthConfig,
     out: &Path,
@@ -175,6 +176,14 @@ pub fn generate(
         path: out.to_path_buf(),
         reason: format!("cannot create the output folder: {e}"),
     })?;
+    // An earlier run's dataset.json must not vouch for a mix of its frames and these.
+    let json = out.join(layout::DATASET_JSON);
+    if json.is_file() {
+        std::fs::remove_file(&json).map_err(|e| SynthError::Write {
+            path: json.clone(),
+            reason: format!("cannot remove the earlier run's file: {e}"),
+        })?;
+    }
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
     let failed = AtomicBool::new(false);

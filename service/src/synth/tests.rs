@@ -51,8 +51,21 @@ fn synth_same_seed_gives_identical_files_and_seeds_differ() {
     assert_eq!(fa.len(), 1 + 3 * 6);
     assert!(fa == files(b.path()), "thread count changed the output");
     let other = SynthConfig { seed: 43, ..SMALL };
+    generate(&SynthConfig { count: 4, ..SMALL }, c.path(), 2, &|_| ()).unwrap();
+    // Over an earlier run: the new dataset.json, not the stale one.
     generate(&other, c.path(), 2, &|_| ()).unwrap();
     let fc = files(c.path());
+    assert_eq!(fc.len(), 1 + 4 * 6, "frame 3 of the earlier run stays");
+    let info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(c.path().join("dataset.json")).unwrap()).unwrap();
+    assert_eq!(
+        (info["seed"].as_u64(), info["count"].as_u64()),
+        (Some(43), Some(3))
+    );
+    let fc: Vec<_> = fc
+        .into_iter()
+        .filter(|(name, _)| !name.starts_with("000003_"))
+        .collect();
     for (x, y) in fa.iter().zip(&fc) {
         assert_eq!(x.0, y.0);
         if x.0.ends_with("_rgb.png") {
