@@ -144,6 +144,11 @@ impl Synthetic {
         &self.root
     }
 
+    /// Frame `index`'s `NNNNNN_meta.json` (objects, camera pose, lights).
+    pub fn meta(&self, index: usize) -> Result<serde_json::Value, EvalError> {
+        io::json(&layout::frame_path(&self.root, index, layout::META))
+    }
+
     fn depth(&self, index: usize, suffix: &str) -> Result<Vec<f32>, EvalError> {
         let path = layout::frame_path(&self.root, index, suffix);
         let (w, h, d) = io::depth_u16(&path)?;
@@ -325,6 +330,7 @@ mod tests {
         }
         let typed = open_synthetic(dir.path()).unwrap();
         assert_eq!(typed.info().seed, 11);
+        assert_eq!(typed.meta(2).unwrap(), render_frame(&CFG, 2).meta);
         assert_eq!(typed.len(), 3);
         assert!(typed.load(3).is_err());
     }
