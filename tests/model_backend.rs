@@ -101,3 +101,26 @@ fn bad_model_folder_is_refused_with_the_file_named() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// With no `--backend` and no `--model`, the daemon runs the model built into the binary: it
+/// says so in `status`, and it completes a 320x240 frame inside the depth range.
+#[test]
+fn default_daemon_serves_the_embedded_model() {
+    let service = unique_service("embedded");
+    let mut cmd = std::process::Command::new(didsee_bin());
+    cmd.args(["serve", "--service", &service]);
+    cmd.env("DIDSEE_LOG", "warn");
+    let _daemon = Proc::spawn(cmd);
+    _daemon.expect_line("didsee: ready", std::time::Duration::from_secs(60));
+    let (w, h) = (320u32, 240u32);
+    let (rgb, depth_mm) = frame_data(w as usize, h as usize, true);
+    let frame = Frame::realsense(w, h, &rgb, &depth_mm, 0.001).with_semantic();
+    let mut client = Client::connect(&service).unwrap();
+    let done = client.complete(&frame).unwrap();
+    assert_eq!(done.depth_m.len(), (w * h) as usize);
+    assert!(done.depth_m.iter().all(|d| (0.3..=1.5).contains(d)));
+    let classes = done.class_map.as_deref().unwrap();
+    assert!(classes.iter().all(|&c| c < 4));
+    let status = client.status().unwrap();
+    assert!(status.backend.contains("embedded"), "{}", status.backend);
+}

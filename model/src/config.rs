@@ -303,11 +303,11 @@ pub struct VaeConfig {
     pub scaling_factor: f64,
     #[serde(default = "default_act")]
     pub act_fn: String,
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub use_quant_conv: Option<bool>,
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub use_post_quant_conv: Option<bool>,
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mid_block_add_attention: Option<bool>,
 }
 
@@ -493,6 +493,12 @@ pub struct DidSeeConfig {
     /// Class colours (RGB); class i decodes from the nearest colour.
     #[serde(default = "default_palette")]
     pub palette: Vec<[u8; 3]>,
+    /// Pad inputs to a multiple of this many pixels (replicate, cropped back after). Default:
+    /// the VAE's downsampling factor, as diffusers pipelines do; a model whose UNet must not
+    /// see odd latent sizes (nearest upsampling back to an odd size shifts features by half a
+    /// pixel per level) sets the VAE factor times 2^(UNet levels - 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pad_multiple_px: Option<usize>,
     /// Informational: the prompt convention of the stored embedding (2 or 77 tokens).
     #[serde(default)]
     pub empty_prompt_tokens: Option<usize>,
@@ -514,6 +520,7 @@ impl Default for DidSeeConfig {
             empty_prompt_embedding: default_embedding_file(),
             default_range_m: default_range(),
             palette: default_palette(),
+            pad_multiple_px: None,
             empty_prompt_tokens: None,
             initialised_from: None,
         }

@@ -189,3 +189,200 @@ pub fn group_norm(
         });
     out
 }
+
+/// Gradient of [`conv2d`] with respect to its input, `[B, Cin, H, W]`, from the output
+/// gradient `gy` `[B, Cout, Ho, Wo]`: every output pixel scatters its gradient back through
+/// the kernel taps. One task per input plane, so no two tasks write the same memory.
+pub fn conv2d_grad_input(gy: &[f32], weight: &[f32], s: ConvShape) -> Vec<f32> {
+    let (ho, wo) = s.out_size();
+    let kk = s.kernel * s.kernel;
+    let plane_in = s.height * s.width;
+    let mut gx = vec![0f32; s.batch * s.cin * plane_in];
+    gx.par_chunks_mut(plane_in)
+        .enumerate()
+        .for_each(|(bc, plane)| {
+            let (b, ci) = (bc / s.cin, bc % s.cin);
+            for co in 0..s.cout {
+                let g = &gy[(b * s.cout + co) * ho * wo..(b * s.cout + co + 1) * ho * wo];
+                let w = &weight[(co * s.cin + ci) * kk..(co * s.cin + ci + 1) * kk];
+                for oy in 0..ho {
+                    let g_row = &g[oy * wo..(oy + 1) * wo];
+                    for ky in 0..s.kernel {
+                        let iy = (oy * s.stride + ky) as isize - s.padding as isize;
+                        if iy < 0 || iy >= s.height as isize {
+                            continue;
+                        }
+                        let row = &mut plane[iy as usize * s.width..(iy as usize + 1) * s.width];
+                        for kx in 0..s.kernel {
+                            let wv = w[ky * s.kernel + kx];
+                            let (lo, hi, offset) = valid_columns(kx, wo, s);
+                            if lo >= hi {
+                                continue;
+                            }
+                            if s.stride == 1 {
+                                let start = (lo as isize + offset) as usize;
+                                for (r, &gv) in
+                                    row[start..start + (hi - lo)].iter_mut().zip(&g_row[lo..hi])
+                                {
+                                    *r += wv * gv;
+                                }
+                            } else {
+                                for (ox, &gv) in g_row.iter().enumerate().take(hi).skip(lo) {
+                                    let ix = (ox as isize * s.stride as isize + offset) as usize;
+                                    row[ix] += wv * gv;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        });
+    gx
+}
+
+/// Gradient of [`conv2d`] with respect to its weight, `[Cout, Cin, k, k]`: for each tap, the
+/// dot product of the output gradient with the correspondingly shifted input.
+pub fn conv2d_grad_weight(x: &[f32], gy: &[f32], s: ConvShape) -> Vec<f32> {
+    let (ho, wo) = s.out_size();
+    let kk = s.kernel * s.kernel;
+    let plane_in = s.height * s.width;
+    let mut gw = vec![0f32; s.cout * s.cin * kk];
+    gw.par_chunks_mut(kk).enumerate().for_each(|(oc, taps)| {
+        let (co, ci) = (oc / s.cin, oc % s.cin);
+        for (t, tap) in taps.iter_mut().enumerate() {
+            let (ky, kx) = (t / s.kernel, t % s.kernel);
+            let (lo, hi, offset) = valid_columns(kx, wo, s);
+            if lo >= hi {
+                continue;
+            }
+            let mut acc = 0f64;
+            for b in 0..s.batch {
+                let g = &gy[(b * s.cout + co) * ho * wo..(b * s.cout + co + 1) * ho * wo];
+                let xp = &x[(b * s.cin + ci) * plane_in..(b * s.cin + ci + 1) * plane_in];
+                for oy in 0..ho {
+                    let iy = (oy * s.stride + ky) as isize - s.padding as isize;
+                    if iy < 0 || iy >= s.height as isize {
+                        continue;
+                    }
+                    let x_row = &xp[iy as usize * s.width..(iy as usize + 1) * s.width];
+                    let g_row = &g[oy * wo..(oy + 1) * wo];
+                    let mut row_acc = 0f32;
+                    if s.stride == 1 {
+                        let start = (lo as isize + offset) as usize;
+                        for (&a, &b) in g_row[lo..hi].iter().zip(&x_row[start..start + (hi - lo)]) {
+                            row_acc += a * b;
+                        }
+                    } else {
+                        for (ox, &gv) in g_row.iter().enumerate().take(hi).skip(lo) {
+                            row_acc +=
+                                gv * x_row[(ox as isize * s.stride as isize + offset) as usize];
+                        }
+                    }
+                    acc += row_acc as f64;
+                }
+            }
+            *tap = acc as f32;
+        }
+    });
+    gw
+}
+
+/// The output columns `lo..hi` whose input column `ox * stride + offset` (offset =
+/// kx - padding) lies inside the image, and that offset.
+fn valid_columns(kx: usize, wo: usize, s: ConvShape) -> (usize, usize, isize) {
+    let offset = kx as isize - s.padding as isize;
+    let lo = if offset >= 0 {
+        0
+    } else {
+        ((-offset) as usize).div_ceil(s.stride)
+    };
+    let limit = s.width as isize - offset;
+    if limit <= 0 {
+        return (0, 0, offset);
+    }
+    let hi = (limit as usize).div_ceil(s.stride).min(wo);
+    (lo, hi, offset)
+}
+
+/// Gradients of [`group_norm`] (with its optional SiLU) for the input, weight and bias, from
+/// the output gradient `gout`. The statistics are recomputed per (sample, group) task; the
+/// weight and bias gradients are summed over tasks afterwards.
+#[allow(clippy::too_many_arguments)]
+pub fn group_norm_backward(
+    x: &[f32],
+    gout: &[f32],
+    batch: usize,
+    channels: usize,
+    spatial: usize,
+    groups: usize,
+    eps: f64,
+    weight: &[f32],
+    bias: &[f32],
+    silu: bool,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let per_group = channels / groups;
+    let chunk = per_group * spatial;
+    let mut gx = vec![0f32; batch * channels * spatial];
+    let partial: Vec<(usize, Vec<f32>, Vec<f32>)> = gx
+        .par_chunks_mut(chunk)
+        .zip(x.par_chunks(chunk).zip(gout.par_chunks(chunk)))
+        .enumerate()
+        .map(|(bg, (gxs, (xs, gos)))| {
+            let g = bg % groups;
+            let (mut sum, mut sq) = (0f64, 0f64);
+            for &v in xs {
+                sum += v as f64;
+                sq += (v as f64) * (v as f64);
+            }
+            let n = xs.len() as f64;
+            let mean = sum / n;
+            let rstd = 1.0 / ((sq / n - mean * mean).max(0.0) + eps).sqrt();
+            let (mut dw, mut db) = (vec![0f32; per_group], vec![0f32; per_group]);
+            // First pass: dL/dy after the SiLU, the weight/bias sums and the two means the
+            // input gradient needs.
+            let (mut mean_dxhat, mut mean_dxhat_xhat) = (0f64, 0f64);
+            for c in 0..per_group {
+                let ch = g * per_group + c;
+                let (w, b) = (weight[ch] as f64, bias[ch] as f64);
+                let range = c * spatial..(c + 1) * spatial;
+                let (mut sdw, mut sdb) = (0f64, 0f64);
+                for (gxv, (&v, &go)) in gxs[range.clone()]
+                    .iter_mut()
+                    .zip(xs[range.clone()].iter().zip(&gos[range]))
+                {
+                    let xhat = (v as f64 - mean) * rstd;
+                    let mut gy = go as f64;
+                    if silu {
+                        let y = w * xhat + b;
+                        let sig = 1.0 / (1.0 + (-y).exp());
+                        gy *= sig * (1.0 + y * (1.0 - sig));
+                    }
+                    sdw += gy * xhat;
+                    sdb += gy;
+                    let dxhat = gy * w;
+                    mean_dxhat += dxhat;
+                    mean_dxhat_xhat += dxhat * xhat;
+                    // Park dxhat here; the second pass turns it into dL/dx.
+                    *gxv = dxhat as f32;
+                }
+                dw[c] = sdw as f32;
+                db[c] = sdb as f32;
+            }
+            mean_dxhat /= n;
+            mean_dxhat_xhat /= n;
+            for (gxv, &v) in gxs.iter_mut().zip(xs) {
+                let xhat = (v as f64 - mean) * rstd;
+                *gxv = (rstd * (*gxv as f64 - mean_dxhat - xhat * mean_dxhat_xhat)) as f32;
+            }
+            (g, dw, db)
+        })
+        .collect();
+    let (mut gw, mut gb) = (vec![0f32; channels], vec![0f32; channels]);
+    for (g, dw, db) in partial {
+        for c in 0..per_group {
+            gw[g * per_group + c] += dw[c];
+            gb[g * per_group + c] += db[c];
+        }
+    }
+    (gx, gw, gb)
+}

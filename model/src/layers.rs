@@ -14,12 +14,6 @@ use candle_nn::{Conv2dConfig, VarBuilder};
 use crate::error::Result;
 use crate::kernels::{self, ConvShape};
 
-/// True when `t` is an f32 CPU tensor outside any autograd graph: the direct kernels apply.
-fn inference_cpu(ts: &[&Tensor]) -> bool {
-    ts.iter()
-        .all(|t| matches!(t.device(), Device::Cpu) && t.dtype() == DType::F32 && !t.track_op())
-}
-
 /// A contiguous f32 copy of a CPU tensor's values (cheap next to the kernels that read it).
 fn values(t: &Tensor) -> Result<Vec<f32>> {
     Ok(t.flatten_all()?.to_vec1::<f32>()?)
@@ -48,50 +42,160 @@ impl Conv2d {
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (cout, cin, kh, kw) = self.weight.dims4()?;
-        let (b, xc, h, w) = x.dims4()?;
+        let (_, xc, h, w) = x.dims4()?;
         let c = &self.config;
-        // Measured on 2 cores: the direct kernel wins on long rows with few input channels
-        // (full-resolution VAE layers, 2-3x); gemm wins on short rows or wide channels.
-        let direct = kh == kw
+        let cpu_f32 = [x, &self.weight]
+            .iter()
+            .all(|t| matches!(t.device(), Device::Cpu) && t.dtype() == DType::F32);
+        let training = x.track_op() || self.weight.track_op();
+        // Measured on 2 cores: in inference the direct kernel wins on long rows with few input
+        // channels (full-resolution VAE layers, 2-3x) and gemm wins elsewhere; candle's
+        // convolution backward (conv_transpose + a vec_dot convolution) is slower than the
+        // direct gradients at every size up to 32 input channels.
+        let taps = cin * kh * kw;
+        let direct = cpu_f32
+            && kh == kw
             && xc == cin
-            && w >= 96
-            && cin * kh * kw <= 16 * 9
             && c.groups == 1
             && c.dilation == 1
             && h + 2 * c.padding >= kh
             && w + 2 * c.padding >= kw
-            && inference_cpu(&[x, &self.weight]);
-        if !direct {
-            let y = x.conv2d(&self.weight, c.padding, c.stride, c.dilation, c.groups)?;
-            return Ok(match &self.bias {
-                Some(bias) => y.broadcast_add(&bias.reshape((1, cout, 1, 1))?)?,
-                None => y,
-            });
+            && if training {
+                taps <= 32 * 9
+            } else {
+                w >= 96 && taps <= 16 * 9
+            };
+        if direct {
+            // The bias is part of the op: a broadcast add's backward is a strided reduction,
+            // which cost more than the convolution's own gradients.
+            let bias = match &self.bias {
+                Some(b) => b.clone(),
+                None => Tensor::zeros(cout, DType::F32, x.device())?,
+            };
+            return Ok(x.contiguous()?.apply_op3(
+                &self.weight.contiguous()?,
+                &bias,
+                DirectConv {
+                    kernel: kh,
+                    stride: c.stride,
+                    padding: c.padding,
+                },
+            )?);
         }
-        let shape = ConvShape {
-            batch: b,
-            cin,
-            cout,
-            height: h,
-            width: w,
-            kernel: kh,
-            stride: c.stride,
-            padding: c.padding,
-        };
-        let bias = self.bias.as_ref().map(values).transpose()?;
-        let out = kernels::conv2d(&values(x)?, &values(&self.weight)?, bias.as_deref(), shape);
+        let y = x.conv2d(&self.weight, c.padding, c.stride, c.dilation, c.groups)?;
+        Ok(match &self.bias {
+            Some(bias) => y.broadcast_add(&bias.reshape((1, cout, 1, 1))?)?,
+            None => y,
+        })
+    }
+}
+
+/// The direct convolution as a candle op with its own backward ([`kernels`]).
+struct DirectConv {
+    kernel: usize,
+    stride: usize,
+    padding: usize,
+}
+
+impl DirectConv {
+    fn shape(&self, x: &[usize], w: &[usize]) -> candle_core::Result<ConvShape> {
+        match (x, w) {
+            ([b, cin, h, wd], [cout, wcin, _, _]) if cin == wcin => Ok(ConvShape {
+                batch: *b,
+                cin: *cin,
+                cout: *cout,
+                height: *h,
+                width: *wd,
+                kernel: self.kernel,
+                stride: self.stride,
+                padding: self.padding,
+            }),
+            _ => candle_core::bail!("direct conv: input {x:?} does not fit weight {w:?}"),
+        }
+    }
+}
+
+fn contiguous_f32<'a>(
+    s: &'a candle_core::CpuStorage,
+    l: &candle_core::Layout,
+) -> candle_core::Result<&'a [f32]> {
+    let data = s.as_slice::<f32>()?;
+    match l.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => candle_core::bail!("direct conv: non-contiguous input"),
+    }
+}
+
+impl candle_core::CustomOp3 for DirectConv {
+    fn name(&self) -> &'static str {
+        "didsee-direct-conv2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+        s3: &candle_core::CpuStorage,
+        l3: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let shape = self.shape(l1.dims(), l2.dims())?;
+        let out = kernels::conv2d(
+            contiguous_f32(s1, l1)?,
+            contiguous_f32(s2, l2)?,
+            Some(contiguous_f32(s3, l3)?),
+            shape,
+        );
         let (ho, wo) = shape.out_size();
-        Ok(Tensor::from_vec(out, (b, cout, ho, wo), x.device())?)
+        Ok((
+            candle_core::CpuStorage::F32(out),
+            (shape.batch, shape.cout, ho, wo).into(),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        weight: &Tensor,
+        bias: &Tensor,
+        _out: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let shape = self.shape(x.dims(), weight.dims())?;
+        let err = |e: crate::ModelError| candle_core::Error::Msg(e.to_string());
+        let gy = values(grad).map_err(err)?;
+        // Only what the graph needs: a frozen layer's weights or a data input get nothing.
+        let gx = if x.track_op() {
+            let w = values(weight).map_err(err)?;
+            let g = kernels::conv2d_grad_input(&gy, &w, shape);
+            Some(Tensor::from_vec(g, x.dims(), x.device())?)
+        } else {
+            None
+        };
+        let gw = if weight.track_op() {
+            let xv = values(x).map_err(err)?;
+            let g = kernels::conv2d_grad_weight(&xv, &gy, shape);
+            Some(Tensor::from_vec(g, weight.dims(), weight.device())?)
+        } else {
+            None
+        };
+        let gb = if bias.track_op() {
+            let (ho, wo) = shape.out_size();
+            let mut g = vec![0f32; shape.cout];
+            for (i, plane) in gy.chunks_exact(ho * wo).enumerate() {
+                g[i % shape.cout] += plane.iter().map(|&v| v as f64).sum::<f64>() as f32;
+            }
+            Some(Tensor::from_vec(g, bias.dims(), bias.device())?)
+        } else {
+            None
+        };
+        Ok((gx, gw, gb))
     }
 }
 
-impl Module for Conv2d {
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        Conv2d::forward(self, x).map_err(|e| candle_core::Error::Msg(e.to_string()))
-    }
-}
-
-/// A convolution read from `vb` (`weight`, `bias`), as `candle_nn::conv2d` names them.
+/// A convolution read from `vb` (`weight`, `bias`), as `candle_nn::conv2d` names and
+/// initialises them.
 pub fn conv2d(
     cin: usize,
     cout: usize,
@@ -134,37 +238,108 @@ impl GroupNorm {
 
     fn apply(&self, x: &Tensor, silu: bool) -> Result<Tensor> {
         let dims = x.dims().to_vec();
-        if dims.len() < 3 || dims[1] % self.groups != 0 {
+        if dims.len() < 3 || self.groups == 0 || !dims[1].is_multiple_of(self.groups) {
             return Err(crate::ModelError::Invalid(format!(
                 "group norm over {dims:?}: channels must be a multiple of {}",
                 self.groups
             )));
         }
-        let (b, c) = (dims[0], dims[1]);
-        if !inference_cpu(&[x, &self.weight, &self.bias]) {
+        let cpu_f32 = [x, &self.weight, &self.bias]
+            .iter()
+            .all(|t| matches!(t.device(), Device::Cpu) && t.dtype() == DType::F32);
+        if !cpu_f32 {
             let y = candle_nn::GroupNorm::new(
                 self.weight.clone(),
                 self.bias.clone(),
-                c,
+                dims[1],
                 self.groups,
                 self.eps,
             )?
             .forward(x)?;
             return Ok(if silu { y.silu()? } else { y });
         }
+        // candle's composed GroupNorm is differentiable, but its backward sums over broadcast
+        // dimensions with strided reductions, the slowest thing in a training step.
+        Ok(x.contiguous()?.apply_op3(
+            &self.weight,
+            &self.bias,
+            GroupNormOp {
+                groups: self.groups,
+                eps: self.eps,
+                silu,
+            },
+        )?)
+    }
+}
+
+/// GroupNorm (+ SiLU) as a candle op with its own backward ([`kernels`]).
+struct GroupNormOp {
+    groups: usize,
+    eps: f64,
+    silu: bool,
+}
+
+impl candle_core::CustomOp3 for GroupNormOp {
+    fn name(&self) -> &'static str {
+        "didsee-group-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+        s3: &candle_core::CpuStorage,
+        l3: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let dims = l1.dims();
+        let (b, c) = (dims[0], dims[1]);
         let spatial = dims[2..].iter().product();
         let out = kernels::group_norm(
-            &values(x)?,
+            contiguous_f32(s1, l1)?,
             b,
             c,
             spatial,
             self.groups,
             self.eps,
-            &values(&self.weight)?,
-            &values(&self.bias)?,
-            silu,
+            contiguous_f32(s2, l2)?,
+            contiguous_f32(s3, l3)?,
+            self.silu,
         );
-        Ok(Tensor::from_vec(out, dims, x.device())?)
+        Ok((candle_core::CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        weight: &Tensor,
+        bias: &Tensor,
+        _out: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let err = |e: crate::ModelError| candle_core::Error::Msg(e.to_string());
+        let dims = x.dims();
+        let (b, c) = (dims[0], dims[1]);
+        let spatial = dims[2..].iter().product();
+        let (gx, gw, gb) = kernels::group_norm_backward(
+            &values(x).map_err(err)?,
+            &values(grad).map_err(err)?,
+            b,
+            c,
+            spatial,
+            self.groups,
+            self.eps,
+            &values(weight).map_err(err)?,
+            &values(bias).map_err(err)?,
+            self.silu,
+        );
+        let dev = x.device();
+        Ok((
+            Some(Tensor::from_vec(gx, dims, dev)?),
+            Some(Tensor::from_vec(gw, weight.dims(), dev)?),
+            Some(Tensor::from_vec(gb, bias.dims(), dev)?),
+        ))
     }
 }
 
@@ -269,6 +444,78 @@ mod tests {
             assert_eq!(ours.dims(), want.dims(), "k{k} s{stride} p{padding}");
             let e = max_abs(&ours, &want);
             assert!(e < 1e-4, "k{k} s{stride} p{padding}: {e}");
+        }
+    }
+
+    /// The direct op's gradients against candle's own convolution backward.
+    #[test]
+    fn direct_convolution_gradients_match_candle() {
+        let dev = Device::Cpu;
+        for (k, stride, padding) in [(3, 1, 1), (3, 2, 0), (1, 1, 0), (3, 2, 1)] {
+            let x = candle_core::Var::randn(0f32, 1., (2, 3, 9, 11), &dev).unwrap();
+            let w = candle_core::Var::randn(0f32, 1., (5, 3, k, k), &dev).unwrap();
+            let b = candle_core::Var::randn(0f32, 1., 5, &dev).unwrap();
+            let cfg = Conv2dConfig {
+                padding,
+                stride,
+                ..Default::default()
+            };
+            let ours = Conv2d::new(w.as_tensor().clone(), Some(b.as_tensor().clone()), cfg)
+                .forward(x.as_tensor())
+                .unwrap();
+            let want = x
+                .as_tensor()
+                .conv2d(w.as_tensor(), padding, stride, 1, 1)
+                .unwrap()
+                .broadcast_add(&b.as_tensor().reshape((1, 5, 1, 1)).unwrap())
+                .unwrap();
+            assert!(max_abs(&ours, &want) < 1e-4);
+            let r = Tensor::randn(0f32, 1., want.dims(), &dev).unwrap();
+            let g_ours = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let g_want = (want * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            for v in [&x, &w, &b] {
+                let a = g_ours.get(v.as_tensor()).unwrap();
+                let b = g_want.get(v.as_tensor()).unwrap();
+                let e = max_abs(a, b);
+                assert!(
+                    e < 1e-3,
+                    "k{k} s{stride} p{padding}: gradient differs by {e}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn group_norm_gradients_match_candle() {
+        let dev = Device::Cpu;
+        let x = candle_core::Var::randn(0f32, 2., (2, 8, 5, 3), &dev).unwrap();
+        let w = candle_core::Var::randn(0f32, 1., 8, &dev).unwrap();
+        let b = candle_core::Var::randn(0f32, 1., 8, &dev).unwrap();
+        let ours = GroupNorm {
+            weight: w.as_tensor().clone(),
+            bias: b.as_tensor().clone(),
+            groups: 2,
+            eps: 1e-6,
+        };
+        let r = Tensor::randn(0f32, 1., (2, 8, 5, 3), &dev).unwrap();
+        for silu in [false, true] {
+            let y = ours.apply(x.as_tensor(), silu).unwrap();
+            let want =
+                candle_nn::GroupNorm::new(w.as_tensor().clone(), b.as_tensor().clone(), 8, 2, 1e-6)
+                    .unwrap()
+                    .forward(x.as_tensor())
+                    .unwrap();
+            let want = if silu { want.silu().unwrap() } else { want };
+            assert!(max_abs(&y, &want) < 1e-5);
+            let g1 = (y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let g2 = (want * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            for v in [&x, &w, &b] {
+                let e = max_abs(
+                    g1.get(v.as_tensor()).unwrap(),
+                    g2.get(v.as_tensor()).unwrap(),
+                );
+                assert!(e < 1e-4, "silu {silu}: gradient differs by {e}");
+            }
         }
     }
 

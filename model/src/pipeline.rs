@@ -100,6 +100,17 @@ impl DidSee {
                 message: format!("palette: {} colours, allowed 1..=256", config.palette.len()),
             });
         }
+        if let Some(m) = config.pad_multiple_px {
+            let factor = vae_config.downsampling_factor();
+            if m == 0 || !m.is_multiple_of(factor) {
+                return Err(ModelError::File {
+                    path: didsee_path,
+                    message: format!(
+                        "pad_multiple_px: {m}, allowed a positive multiple of the VAE's downsampling factor {factor}"
+                    ),
+                });
+            }
+        }
         let mode = if config.cross_task_attention {
             SelfAttentionMode::CrossTask
         } else {
@@ -205,9 +216,13 @@ impl DidSee {
         &self.device
     }
 
-    /// Input sizes must be multiples of this (the pipeline pads to it).
+    /// Inputs are padded to multiples of this many pixels (and cropped back).
     pub fn size_multiple(&self) -> usize {
-        self.vae.config.downsampling_factor()
+        let factor = self.vae.config.downsampling_factor();
+        match self.config.pad_multiple_px {
+            Some(m) if m > 0 && m.is_multiple_of(factor) => m,
+            _ => factor,
+        }
     }
 
     /// Completes a batch of frames of one size in one UNet call.

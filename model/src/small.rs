@@ -2,8 +2,10 @@
 //! architecture as SD2-DidSee (12-channel UNet with task switcher and cross-task attention,
 //! AutoencoderKL, zero-SNR v-prediction), at a size a 2-core CPU serves at 320x240.
 //!
-//! Attention runs at 1/16 and 1/32 of the image only: at 1/8 (1280 tokens at 320x240, 2560
-//! keys with cross-task attention) it cost more than the rest of the UNet together.
+//! The sizes come from the 250 ms budget at 320x240 on 2 cores (measured with `didsee bench
+//! model`): attention runs at 1/16 and 1/32 of the image only (at 1/8, 1280 tokens and 2560
+//! cross-task keys, it cost more than the rest of the UNet together), and the VAE's
+//! full-resolution level has 4 channels (the VAE at [8, 16, 32, 32] took 60% of a request).
 
 use std::path::Path;
 
@@ -19,17 +21,17 @@ use crate::unet::UNet;
 
 pub const UNET_CONFIG: &str = r#"{
   "in_channels": 12, "out_channels": 4,
-  "block_out_channels": [32, 64, 128],
+  "block_out_channels": [32, 64, 64],
   "down_block_types": ["DownBlock2D", "CrossAttnDownBlock2D", "CrossAttnDownBlock2D"],
   "up_block_types": ["CrossAttnUpBlock2D", "CrossAttnUpBlock2D", "UpBlock2D"],
-  "layers_per_block": 1, "attention_head_dim": [2, 4, 8], "cross_attention_dim": 32,
+  "layers_per_block": 1, "attention_head_dim": [2, 4, 4], "cross_attention_dim": 32,
   "norm_num_groups": 8, "use_linear_projection": true, "flip_sin_to_cos": true, "freq_shift": 0,
   "class_embed_type": "projection", "projection_class_embeddings_input_dim": 4
 }"#;
 
 pub const VAE_CONFIG: &str = r#"{
   "in_channels": 3, "out_channels": 3, "latent_channels": 4, "layers_per_block": 1,
-  "block_out_channels": [8, 16, 32, 32], "norm_num_groups": 8,
+  "block_out_channels": [4, 8, 16, 32], "norm_num_groups": 4,
   "down_block_types": ["DownEncoderBlock2D", "DownEncoderBlock2D", "DownEncoderBlock2D", "DownEncoderBlock2D"],
   "up_block_types": ["UpDecoderBlock2D", "UpDecoderBlock2D", "UpDecoderBlock2D", "UpDecoderBlock2D"]
 }"#;
@@ -50,6 +52,11 @@ pub fn vae_config() -> Result<VaeConfig> {
 
 pub fn unet_config() -> Result<UNetConfig> {
     parse(UNET_CONFIG)
+}
+
+fn unet_config_levels(text: &str) -> Result<usize> {
+    let c: UNetConfig = parse(text)?;
+    Ok(c.block_out_channels.len().max(1))
 }
 
 fn io(path: &Path, e: impl std::fmt::Display) -> ModelError {
@@ -74,12 +81,19 @@ fn pretty(v: &impl serde::Serialize) -> Result<Vec<u8>> {
 /// `vae/`), a freshly initialised small UNet, the zero-SNR scheduler, `didsee.json` with
 /// `range_m`, and a fixed pseudo-random "empty prompt" embedding (no text encoder exists at
 /// this size; the UNet learns against whatever constant it is given).
-pub fn init_folder(vae: &Path, out: &Path, range_m: [f32; 2], seed: u64) -> Result<()> {
+pub fn init_folder(
+    vae: &Path,
+    unet_json: Option<&str>,
+    out: &Path,
+    range_m: [f32; 2],
+    seed: u64,
+) -> Result<()> {
     let device = Device::Cpu;
     let src = ModelSource::Dir(vae);
     let vae_config: VaeConfig = src.json("vae/config.json")?;
     let vae_weights = src.read(&src.weights_file("vae")?)?;
-    let unet_config = unet_config()?;
+    let unet_text = unet_json.unwrap_or(UNET_CONFIG);
+    let unet_config: UNetConfig = parse(unet_text)?;
     if unet_config.in_channels != 3 * vae_config.latent_channels {
         return Err(ModelError::Invalid(format!(
             "{}: latent_channels {} does not fit the small UNet's in_channels {}",
@@ -100,15 +114,17 @@ pub fn init_folder(vae: &Path, out: &Path, range_m: [f32; 2], seed: u64) -> Resu
         &out.join("vae/diffusion_pytorch_model.safetensors"),
         &vae_weights,
     )?;
-    let unet_json: serde_json::Value = parse(UNET_CONFIG)?;
-    write(&out.join("unet/config.json"), &pretty(&unet_json)?)?;
+    let unet_value: serde_json::Value = parse(unet_text)?;
+    write(&out.join("unet/config.json"), &pretty(&unet_value)?)?;
     varmap.save(out.join("unet/diffusion_pytorch_model.safetensors"))?;
     let sched: serde_json::Value = parse(SCHEDULER_CONFIG)?;
     write(
         &out.join("scheduler/scheduler_config.json"),
         &pretty(&sched)?,
     )?;
+    let unet_levels = unet_config_levels(unet_text)?;
     let config = DidSeeConfig {
+        pad_multiple_px: Some(vae_config.downsampling_factor() << (unet_levels - 1)),
         default_range_m: range_m,
         palette: PALETTE.to_vec(),
         empty_prompt_tokens: Some(2),
@@ -157,9 +173,11 @@ mod tests {
             .save(&vae_dir)
             .unwrap();
         let out = tmp.path().join("model");
-        init_folder(&vae_dir, &out, [0.3, 1.5], 7).unwrap();
+        init_folder(&vae_dir, None, &out, [0.3, 1.5], 7).unwrap();
         let m = DidSee::load(&out, &dev, &LoadOptions::default()).unwrap();
         assert_eq!(m.config.palette.len(), 4);
+        // x8 VAE, 3 UNet levels: latents padded to a multiple of 4 (no odd sizes inside).
+        assert_eq!(m.size_multiple(), 32);
         let (w, h) = (64, 48);
         let rgb = vec![100u8; w * h * 3];
         let depth = vec![0.8f32; w * h];

@@ -26,7 +26,8 @@ class Daemon:
     def __init__(self, service: str, *args: str):
         self.service = service
         self.proc = subprocess.Popen(
-            [didsee_bin(), "serve", "--service", service, *args],
+            [didsee_bin(), "serve", "--service", service,
+             *(() if "--backend" in args else ("--backend", "fill")), *args],
             stdout=subprocess.PIPE,
             env={**os.environ, "DIDSEE_LOG": "warn"},
             text=True,

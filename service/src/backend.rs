@@ -142,7 +142,7 @@ impl Backend for FillBackend {
 }
 
 /// The backends `--backend` accepts.
-pub const BACKENDS: &str = "didsee (with --model DIR), fill, nearest, noop";
+pub const BACKENDS: &str = "didsee (the embedded model, or --model DIR), fill, nearest, noop";
 
 /// What `--backend` and its options name.
 #[derive(Debug, Clone, Default)]

@@ -2,7 +2,8 @@
 //!
 //! - [`fill`]: classical hole filling (the `fill` backend and the model's preprocessing);
 //! - [`backend`]: the trait the daemon drives, with the classical backends;
-//! - [`model_backend`]: the DidSee model as a backend;
+//! - [`model_backend`]: the DidSee model as a backend; [`embedded`]: the default model;
+//! - [`synth`]: the synthetic data generator; [`train`]: training data for `didsee train`;
 //! - [`daemon`]: the iceoryx2 server loop;
 //! - [`geometry`]: pinhole back-projection;
 //! - [`output`]: the files `didsee complete` writes (PNG mm, NPY metres, PLY, JSON);
@@ -11,6 +12,7 @@
 
 pub mod backend;
 pub mod daemon;
+pub mod embedded;
 pub mod eval;
 pub mod fill;
 pub mod geometry;
@@ -18,3 +20,4 @@ pub mod model_backend;
 pub mod output;
 pub mod sample;
 pub mod synth;
+pub mod train;

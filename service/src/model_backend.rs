@@ -6,11 +6,13 @@
 use std::time::Instant;
 
 use candle_core::Device;
+use didsee_model::folder::ModelSource;
 use didsee_model::{DidSee, FrameInput, LoadOptions};
 use didsee_proto::{ColorEncoding, DepthRange};
 use tracing::info;
 
 use crate::backend::{Backend, BackendError, BackendInput, BackendOutput, BackendSpec};
+use crate::embedded;
 use crate::fill::fill_nearest_depth;
 
 pub struct ModelBackend {
@@ -42,12 +44,8 @@ fn device(name: Option<&str>) -> Result<Device, BackendError> {
 }
 
 impl ModelBackend {
+    /// The model of `--model DIR`, or the embedded default without it.
     pub fn load(spec: &BackendSpec) -> Result<Self, BackendError> {
-        let dir = spec.model.as_ref().ok_or_else(|| {
-            BackendError::Failed(
-                "--backend didsee needs --model DIR (a DidSee model folder)".into(),
-            )
-        })?;
         let zero_snr = match spec.schedule.as_deref() {
             None => None,
             Some("zero-snr") => Some(true),
@@ -63,13 +61,18 @@ impl ModelBackend {
             zero_snr,
         };
         let t = Instant::now();
-        let model = DidSee::load(dir, &device(spec.device.as_deref())?, &options)
-            .map_err(|e| BackendError::Failed(format!("loading {}: {e}", dir.display())))?;
-        info!(model = %dir.display(), secs = t.elapsed().as_secs_f32(), "model loaded");
-        Ok(Self {
-            model,
-            name: format!("didsee ({})", dir.display()),
-        })
+        let device = device(spec.device.as_deref())?;
+        let (source, name) = match &spec.model {
+            Some(dir) => (ModelSource::Dir(dir), format!("didsee ({})", dir.display())),
+            None => (
+                embedded::source(),
+                "didsee (embedded default model)".to_string(),
+            ),
+        };
+        let model = DidSee::load_from(source, &device, &options, None)
+            .map_err(|e| BackendError::Failed(format!("loading {name}: {e}")))?;
+        info!(model = %name, secs = t.elapsed().as_secs_f32(), "model loaded");
+        Ok(Self { model, name })
     }
 
     pub fn model(&self) -> &DidSee {

@@ -103,10 +103,15 @@ impl Drop for Proc {
     }
 }
 
-/// Starts `didsee serve` on `service` and waits until it is ready.
+/// Starts `didsee serve` on `service` and waits until it is ready. Without a `--backend` in
+/// `extra` it runs `fill` (deterministic and fast; the tests check its exact answers).
 pub fn start_daemon(service: &str, extra: &[&str]) -> Proc {
     let mut cmd = Command::new(didsee_bin());
-    cmd.args(["serve", "--service", service]).args(extra);
+    cmd.args(["serve", "--service", service]);
+    if !extra.contains(&"--backend") {
+        cmd.args(["--backend", "fill"]);
+    }
+    cmd.args(extra);
     cmd.env("DIDSEE_LOG", "warn");
     let p = Proc::spawn(cmd);
     p.expect_line("didsee: ready", Duration::from_secs(30));

@@ -3,15 +3,16 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use candle_core::Device;
 use clap::Args;
 use didsee_model::{DidSee, FrameInput, LoadOptions, StageTimes};
 
 #[derive(Args, Debug)]
 pub struct ModelArgs {
-    /// Model folder; or --random-sd2 for the SD2-size architecture with random weights.
-    #[arg(long, value_name = "DIR", required_unless_present = "random_sd2")]
+    /// Model folder (default: the embedded model); or --random-sd2 for the SD2-size
+    /// architecture with random weights.
+    #[arg(long, value_name = "DIR", conflicts_with = "random_sd2")]
     model: Option<PathBuf>,
     /// Build the full SD2-size DidSee (865M-parameter UNet, SD2 VAE) with random weights.
     #[arg(long)]
@@ -50,11 +51,20 @@ pub fn run(a: ModelArgs) -> Result<()> {
             didsee_model::sd2::random_sd2(&device)?,
             "SD2-size DidSee, random weights".to_string(),
         )
-    } else {
-        let dir = a.model.clone().context("--model DIR")?;
+    } else if let Some(dir) = &a.model {
         (
-            DidSee::load(&dir, &device, &LoadOptions::default())?,
+            DidSee::load(dir, &device, &LoadOptions::default())?,
             dir.display().to_string(),
+        )
+    } else {
+        (
+            DidSee::load_from(
+                didsee_service::embedded::source(),
+                &device,
+                &LoadOptions::default(),
+                None,
+            )?,
+            "the embedded default model".to_string(),
         )
     };
     println!(

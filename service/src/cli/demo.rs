@@ -7,26 +7,33 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use didsee_service::output::{read_depth, write_depth_png_mm, write_rgb_png, DepthFile};
-use didsee_service::sample::tabletop;
+use didsee_service::sample::{tabletop, SampleFrame};
 
 use super::DaemonChild;
 
-/// How far raw and completed depth are from the sample's ground truth, in millimetres.
-fn report_against_ground_truth(result: &Path, raw_mm: &[u16], gt_m: &[f32]) -> Result<()> {
+/// How far raw and completed depth are from the sample's ground truth, in millimetres, over
+/// all pixels and over the transparent / specular objects.
+fn report_against_ground_truth(result: &Path, s: &SampleFrame) -> Result<()> {
     let (_, _, completed) = read_depth(&result.join("depth.npy"))?;
     let DepthFile::F32Metres(done) = completed else {
         bail!("depth.npy is not float32 metres");
     };
-    let mae_mm = |pred: &dyn Fn(usize) -> Option<f32>| {
+    let gt_m = &s.gt_depth_m;
+    let mae_mm = |pred: &dyn Fn(usize) -> Option<f32>, objects: bool| {
         let (sum, n) = (0..gt_m.len())
+            .filter(|&i| gt_m[i].is_finite() && (!objects || s.object_mask[i]))
             .filter_map(|i| pred(i).map(|p| (p - gt_m[i]).abs()))
-            .fold((0.0f64, 0usize), |(s, n), e| (s + e as f64, n + 1));
+            .fold((0.0f64, 0usize), |(a, n), e| (a + e as f64, n + 1));
         (1000.0 * sum / n.max(1) as f64, n)
     };
-    let (raw_mae, raw_n) = mae_mm(&|i| (raw_mm[i] > 0).then(|| raw_mm[i] as f32 / 1000.0));
-    let (done_mae, done_n) = mae_mm(&|i| done[i].is_finite().then_some(done[i]));
+    let raw = |i: usize| (s.raw_depth_mm[i] > 0).then(|| s.raw_depth_mm[i] as f32 / 1000.0);
+    let ours = |i: usize| done[i].is_finite().then_some(done[i]);
+    let (raw_mae, raw_n) = mae_mm(&raw, false);
+    let (done_mae, done_n) = mae_mm(&ours, false);
+    let (raw_obj, _) = mae_mm(&raw, true);
+    let (done_obj, _) = mae_mm(&ours, true);
     println!(
-        "vs ground truth: raw depth covers {:.1}% of pixels, MAE {raw_mae:.1} mm; completed covers {:.1}%, MAE {done_mae:.1} mm",
+        "vs ground truth: raw depth covers {:.1}% of pixels, MAE {raw_mae:.1} mm (objects {raw_obj:.1} mm where it has depth); completed covers {:.1}%, MAE {done_mae:.1} mm (objects {done_obj:.1} mm)",
         100.0 * raw_n as f64 / gt_m.len() as f64,
         100.0 * done_n as f64 / gt_m.len() as f64,
     );
@@ -93,7 +100,7 @@ pub fn run(out: &Path, backend: &str) -> Result<()> {
     }
     let summary = std::fs::read_to_string(result.join("summary.json"))?;
     println!("{summary}");
-    report_against_ground_truth(&result, &s.raw_depth_mm, &s.gt_depth_m)?;
+    report_against_ground_truth(&result, &s)?;
     println!("inputs:  {}", input.display());
     println!(
         "outputs: {} (depth.png mm, depth.npy m, depth_color.png, points.ply, summary.json)",

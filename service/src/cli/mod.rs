@@ -9,6 +9,7 @@ mod init;
 mod serve;
 mod status;
 mod synth;
+mod train;
 
 use std::path::PathBuf;
 
@@ -53,6 +54,13 @@ enum Command {
     /// transparent and specular objects, a simulated active-stereo sensor, GT depth and class
     /// maps) in the layout of docs/synthetic.md.
     Synth(synth::SynthArgs),
+    /// Train a DidSee UNet with the paper's recipe (t = T-1, one step, x0 = -v, frozen VAE,
+    /// L1 depth + 0.1 x L1 semantic, AdamW); checkpoints in the diffusers layout, --resume.
+    Train(Box<train::unet::TrainArgs>),
+    /// Train the small autoencoder of the embedded model on RGB, depth and palette images.
+    TrainVae(Box<train::vae::TrainVaeArgs>),
+    /// Write the embedded model's starting folder: a trained small VAE and a fresh UNet.
+    InitSmall(train::InitSmallArgs),
     /// Turn a stock SD2 folder into a DidSee-shaped one (12-channel conv_in, task switcher,
     /// zero-SNR scheduler, stored empty-prompt embedding).
     InitFromSd2(init::InitArgs),
@@ -65,8 +73,8 @@ enum Command {
         /// Output folder.
         #[arg(long, default_value = "didsee-demo")]
         out: PathBuf,
-        /// Backend the demo daemon runs.
-        #[arg(long, default_value = "fill")]
+        /// Backend the demo daemon runs (default: the embedded DidSee model).
+        #[arg(long, default_value = "didsee")]
         backend: String,
     },
 }
@@ -90,6 +98,9 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Eval(a) => eval::run(*a),
         Command::InitFromSd2(a) => init::run(a),
         Command::Synth(a) => synth::run(a),
+        Command::Train(a) => train::train(*a),
+        Command::TrainVae(a) => train::train_vae(*a),
+        Command::InitSmall(a) => train::init_small(a),
         Command::EvalExamples { out } => eval::write_examples(&out),
         Command::Bench(b) => bench::run(b),
         Command::Demo { out, backend } => demo::run(&out, &backend),

@@ -9,12 +9,13 @@ use didsee_service::daemon::{serve, DaemonConfig};
 /// Which backend to run and its options (shared by `serve` and `bench model`).
 #[derive(Args, Debug, Clone)]
 pub struct BackendArgs {
-    /// Backend: didsee (the model; needs --model), fill (colour-guided hole filling), nearest
-    /// (TransCG-style nearest valid pixel), noop (returns the input depth; transport benchmarks).
-    #[arg(long, default_value = "fill")]
+    /// Backend: didsee (the model: the embedded default, or --model DIR), fill (colour-guided
+    /// hole filling), nearest (TransCG-style nearest valid pixel), noop (returns the input
+    /// depth; transport benchmarks).
+    #[arg(long, default_value = "didsee")]
     pub backend: String,
     /// DidSee model folder (diffusers layout: unet/, vae/, scheduler/, didsee.json and the
-    /// empty-prompt embedding).
+    /// empty-prompt embedding); default: the model built into this binary.
     #[arg(long, value_name = "DIR")]
     pub model: Option<PathBuf>,
     /// Inference steps (1 = the paper's single step; more runs DDIM, for the ablation).

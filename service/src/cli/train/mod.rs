@@ -1,0 +1,134 @@
+//! Training commands: `didsee train` (the UNet, the paper's recipe), `didsee train-vae` (the
+//! small autoencoder) and `didsee init-small` (the embedded model's starting folder).
+
+mod run;
+pub mod unet;
+pub mod vae;
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+
+/// Options both training commands take.
+#[derive(Args, Debug)]
+pub struct Common {
+    /// Dataset root (the `didsee synth` layout by default; any --dataset with class maps).
+    #[arg(long)]
+    data: PathBuf,
+    /// Dataset layout of --data (see `didsee eval --help`).
+    #[arg(long, default_value = "synthetic")]
+    dataset: String,
+    /// Output folder: checkpoints, latest.json, train_log.jsonl and the final model/.
+    #[arg(long)]
+    out: PathBuf,
+    /// Optimiser steps in total (a resumed run continues up to this count).
+    #[arg(long, default_value_t = 2000)]
+    steps: u64,
+    /// Crops per micro-batch.
+    #[arg(long, default_value_t = 4)]
+    batch: usize,
+    /// Micro-batches whose gradients are averaged into one optimiser step.
+    #[arg(long, default_value_t = 1)]
+    accumulate: usize,
+    /// Random crop WIDTHxHEIGHT in pixels, multiples of 64.
+    #[arg(long, default_value = "128x128")]
+    crop: String,
+    #[arg(long, default_value_t = 1e-2)]
+    weight_decay: f64,
+    /// Steps between checkpoints (the last step always writes one).
+    #[arg(long, default_value_t = 100)]
+    checkpoint_every: u64,
+    /// Seed of the crop, flip and frame choices.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Use only the first N frames of --data.
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Continue the run in --out from its latest checkpoint (weights, optimiser state, step).
+    #[arg(long)]
+    resume: bool,
+}
+
+impl Common {
+    fn check(&self) -> Result<()> {
+        if self.steps == 0 || self.batch == 0 || self.accumulate == 0 || self.checkpoint_every == 0
+        {
+            bail!("--steps, --batch, --accumulate and --checkpoint-every must be at least 1");
+        }
+        Ok(())
+    }
+}
+
+pub(crate) fn parse_crop(s: &str) -> Result<(usize, usize)> {
+    let (w, h) = s
+        .split_once('x')
+        .with_context(|| format!("--crop {s}: expected WIDTHxHEIGHT, e.g. 128x128"))?;
+    let w = w
+        .trim()
+        .parse()
+        .with_context(|| format!("--crop {s}: width is not a number"))?;
+    let h = h
+        .trim()
+        .parse()
+        .with_context(|| format!("--crop {s}: height is not a number"))?;
+    Ok((w, h))
+}
+
+#[derive(Args, Debug)]
+pub struct InitSmallArgs {
+    /// A folder holding the trained autoencoder in `vae/` (train-vae's OUT/model).
+    #[arg(long)]
+    vae: PathBuf,
+    /// Output model folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// UNet config.json (default: the embedded model's small config).
+    #[arg(long)]
+    unet_config: Option<PathBuf>,
+    /// Depth range the model works in, MIN,MAX metres (stored in didsee.json).
+    #[arg(long, default_value = "0.3,1.5")]
+    range: String,
+    /// Seed of the stored constant text embedding.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+pub fn train(a: unet::TrainArgs) -> Result<()> {
+    a.common().check()?;
+    unet::run(a)
+}
+
+pub fn train_vae(a: vae::TrainVaeArgs) -> Result<()> {
+    a.common().check()?;
+    vae::run(a)
+}
+
+pub fn init_small(a: InitSmallArgs) -> Result<()> {
+    let r: Vec<f32> = a
+        .range
+        .split(',')
+        .map(|p| p.trim().parse::<f32>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("--range {}: expected MIN,MAX metres", a.range))?;
+    let [lo, hi] = r[..] else {
+        bail!("--range {}: expected MIN,MAX metres", a.range);
+    };
+    if !(lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo < hi) {
+        bail!("--range {}: expected 0 <= MIN < MAX", a.range);
+    }
+    let unet = match &a.unet_config {
+        Some(p) => Some(
+            std::fs::read_to_string(p).with_context(|| format!("--unet-config {}", p.display()))?,
+        ),
+        None => None,
+    };
+    didsee_model::small::init_folder(&a.vae, unet.as_deref(), &a.out, [lo, hi], a.seed)?;
+    println!(
+        "wrote {} (small DidSee: random UNet, VAE from {}); train it with `didsee train --init {} ...`",
+        a.out.display(),
+        a.vae.display(),
+        a.out.display()
+    );
+    Ok(())
+}

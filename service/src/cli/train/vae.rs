@@ -1,0 +1,195 @@
+//! `didsee train-vae`: the small AutoencoderKL on a dataset's RGB, depth and palette images
+//! (reconstruction L1 + a small KL term), ending with the latent scaling factor measured on
+//! the data (as SD's 0.18215 was).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use clap::Args;
+use didsee_model::folder::ModelSource;
+use didsee_model::train::optim::{AdamW, AdamWConfig};
+use didsee_model::train::vae::VaeTrainer;
+use didsee_model::train::{accumulate, named_vars};
+use didsee_proto::DepthRange;
+use didsee_service::eval::{self, OpenOptions};
+use didsee_service::train::{check_crop, TrainingSet};
+use serde_json::json;
+
+use super::run::{latest, progress, save_checkpoint, step_rng, TrainLog, TrainerState};
+use super::{parse_crop, Common};
+
+#[derive(Args, Debug)]
+pub struct TrainVaeArgs {
+    /// VAE config.json to train (default: the embedded model's small config).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Depth range the depth images are normalised with, MIN,MAX metres.
+    #[arg(long, default_value = "0.3,1.5")]
+    range: String,
+    /// Weight of the KL term.
+    #[arg(long, default_value_t = 1e-6)]
+    kl_weight: f64,
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    #[command(flatten)]
+    common: Common,
+}
+
+fn parse_range(s: &str) -> Result<DepthRange> {
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f32>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("--range {s}: expected MIN,MAX in metres"))?;
+    match v[..] {
+        [lo, hi] if lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo < hi => Ok(DepthRange {
+            min_m: lo,
+            max_m: hi,
+        }),
+        _ => bail!("--range {s}: expected MIN,MAX metres with 0 <= MIN < MAX"),
+    }
+}
+
+impl TrainVaeArgs {
+    pub(super) fn common(&self) -> &Common {
+        &self.common
+    }
+}
+
+pub fn run(a: TrainVaeArgs) -> Result<()> {
+    let c = &a.common;
+    let crop = parse_crop(&c.crop)?;
+    let range = parse_range(&a.range)?;
+    std::fs::create_dir_all(&c.out).with_context(|| format!("--out {}", c.out.display()))?;
+    let device = Device::Cpu;
+    let (mut trainer, mut state, resumed_from) = match (c.resume, latest(&c.out)?) {
+        (true, Some((dir, state))) => (
+            VaeTrainer::load(ModelSource::Dir(&dir), &device)?,
+            state,
+            Some(dir),
+        ),
+        (true, None) => bail!(
+            "--resume: {} holds no checkpoint (latest.json); start without --resume",
+            c.out.display()
+        ),
+        (false, Some(_)) => bail!(
+            "--out {} already holds a training run; pass --resume to continue it, or choose another --out",
+            c.out.display()
+        ),
+        (false, None) => {
+            let config = match &a.config {
+                Some(p) => didsee_model::folder::read_json(p)?,
+                None => didsee_model::small::vae_config()?,
+            };
+            (
+                VaeTrainer::new(config, &device)?,
+                TrainerState {
+                    step: 0,
+                    seed: c.seed,
+                    elapsed_s: 0.0,
+                },
+                None,
+            )
+        }
+    };
+    trainer.kl_weight = a.kl_weight;
+    let factor = trainer.vae.config.downsampling_factor();
+    let dataset = eval::open(&c.dataset, &c.data, &OpenOptions::default())?;
+    let pb = progress(0, 0, "loading", "frames");
+    let palette = didsee_model::small::PALETTE;
+    let data = TrainingSet::load(dataset.as_ref(), range, &palette, c.limit, &pb)?;
+    pb.finish_and_clear();
+    check_crop(crop, (data.width, data.height)).map_err(anyhow::Error::msg)?;
+    let vars = named_vars(&trainer.varmap)?;
+    let mut opt = AdamW::new(
+        vars.clone(),
+        AdamWConfig {
+            lr: a.lr,
+            weight_decay: c.weight_decay,
+            ..Default::default()
+        },
+    )?;
+    if let Some(dir) = &resumed_from {
+        opt.load(&dir.join("optimizer.safetensors"), state.step)?;
+    }
+    println!(
+        "training a VAE ({} tensors, x{factor} downsampling) on {} frames, {}x{} crops, batch {} x 4 images, {} steps",
+        vars.len(),
+        data.len(),
+        crop.0,
+        crop.1,
+        c.batch,
+        c.steps
+    );
+    let mut log = TrainLog::open(&c.out)?;
+    let pb = progress(c.steps, state.step, "train-vae", "steps");
+    let lat = trainer.vae.config.latent_channels;
+    let latent_shape = |n: usize| (4 * n, lat, crop.1 / factor, crop.0 / factor);
+    while state.step < c.steps {
+        let t = Instant::now();
+        let mut rng = step_rng(state.seed, state.step);
+        let mut grads = None;
+        let (mut rec, mut kl) = (0f64, 0f64);
+        for _ in 0..c.accumulate {
+            let images = data.vae_images(&mut rng, c.batch, crop, &device)?;
+            let noise = Tensor::randn(0f32, 1f32, latent_shape(c.batch), &device)?;
+            let l = trainer.losses(&images, &noise)?;
+            accumulate(
+                &mut grads,
+                l.total.backward()?,
+                &vars,
+                1.0 / c.accumulate as f64,
+            )?;
+            rec += f64::from(l.reconstruction) / c.accumulate as f64;
+            kl += f64::from(l.kl) / c.accumulate as f64;
+        }
+        if let Some(g) = &grads {
+            opt.update(g)?;
+        }
+        state.step += 1;
+        let secs = t.elapsed().as_secs_f64();
+        state.elapsed_s += secs;
+        log.write(&json!({
+            "step": state.step, "reconstruction_l1": rec, "kl": kl, "lr": a.lr,
+            "step_s": secs, "elapsed_s": state.elapsed_s,
+        }))?;
+        pb.set_position(state.step);
+        pb.set_message(format!("L1 {rec:.4} KL {kl:.1}"));
+        if state.step % c.checkpoint_every == 0 || state.step == c.steps {
+            let (vae, optimiser) = (&trainer, &opt);
+            save_checkpoint(&c.out, &state, |dir| {
+                vae.save(dir)?;
+                optimiser.save(&dir.join("optimizer.safetensors"))?;
+                Ok(())
+            })?;
+        }
+    }
+    pb.finish();
+    // The UNet wants unit-variance latents: measure the posterior means' spread on the data.
+    let mut rng = step_rng(state.seed ^ 1, 0);
+    let images = data.vae_images(&mut rng, 8, crop, &device)?;
+    let mean = trainer.vae.encode_mean(&images)?.detach();
+    let std = mean
+        .broadcast_sub(&mean.mean_all()?)?
+        .sqr()?
+        .mean_all()?
+        .sqrt()?
+        .to_scalar::<f32>()?;
+    trainer.vae.config.scaling_factor = 1.0 / f64::from(std.max(1e-3));
+    let model = c.out.join("model");
+    if model.exists() {
+        std::fs::remove_dir_all(&model)?;
+    }
+    trainer.save(&model)?;
+    println!(
+        "trained {} steps in {:.0} s; latent std {std:.3} -> scaling_factor {:.4}; VAE: {} (next: didsee init-small --vae {} --out DIR)",
+        state.step,
+        state.elapsed_s,
+        trainer.vae.config.scaling_factor,
+        model.display(),
+        model.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,212 @@
+//! Training frames in memory and the random crops and flips drawn from them.
+//!
+//! Every frame is prepared once, the way the daemon prepares a request: raw depth outside the
+//! model's range is missing, holes get the nearest valid depth
+//! ([`crate::model_backend::model_input_depth`]), and depth is normalised into [-1, 1] by the
+//! model's range. Batches are drawn from a seeded generator, so a run (and its resume) sees
+//! the same crops.
+
+use candle_core::{Device, Tensor};
+use didsee_model::train::unet::DepthBatch;
+use didsee_proto::DepthRange;
+use indicatif::ProgressBar;
+
+use crate::eval::{Dataset, EvalError};
+use crate::model_backend::model_input_depth;
+use crate::synth::rng::Rng;
+
+/// One prepared frame (all maps `width * height`, row-major).
+struct Frame {
+    rgb: Vec<u8>,
+    /// Hole-filled sensor depth, normalised to [-1, 1].
+    depth_in: Vec<f32>,
+    /// Ground truth normalised to [-1, 1]; NaN where invalid or outside the range.
+    depth_gt: Vec<f32>,
+    class: Vec<u8>,
+}
+
+pub struct TrainingSet {
+    frames: Vec<Frame>,
+    pub width: usize,
+    pub height: usize,
+    palette: Vec<[f32; 3]>,
+}
+
+/// A crop size for the UNet: multiples of 64 px (candle's nearest-upsampling backward needs
+/// whole factors all the way down) that fit the frames.
+pub fn check_crop(crop: (usize, usize), frame: (usize, usize)) -> Result<(), String> {
+    let (cw, ch) = crop;
+    if cw == 0 || ch == 0 || cw % 64 != 0 || ch % 64 != 0 {
+        return Err(format!(
+            "--crop {cw}x{ch}: width and height must be positive multiples of 64"
+        ));
+    }
+    if cw > frame.0 || ch > frame.1 {
+        return Err(format!(
+            "--crop {cw}x{ch}: larger than the {}x{} frames",
+            frame.0, frame.1
+        ));
+    }
+    Ok(())
+}
+
+fn normalise(d: f32, range: DepthRange) -> f32 {
+    2.0 * (d.clamp(range.min_m, range.max_m) - range.min_m) / (range.max_m - range.min_m) - 1.0
+}
+
+impl TrainingSet {
+    /// Reads up to `limit` frames of `data` (all when `None`); every frame must have a class
+    /// map and one size.
+    pub fn load(
+        data: &dyn Dataset,
+        range: DepthRange,
+        palette: &[[u8; 3]],
+        limit: Option<usize>,
+        progress: &ProgressBar,
+    ) -> Result<Self, EvalError> {
+        let n = limit.map_or(data.len(), |l| l.min(data.len()));
+        if n == 0 {
+            return Err(EvalError::Options(
+                "the training dataset has no frames".into(),
+            ));
+        }
+        progress.set_length(n as u64);
+        let mut frames = Vec::with_capacity(n);
+        let (mut width, mut height) = (0, 0);
+        for i in 0..n {
+            let s = data.load(i)?;
+            if i == 0 {
+                (width, height) = (s.width, s.height);
+            } else if (s.width, s.height) != (width, height) {
+                return Err(EvalError::Options(format!(
+                    "frame {}: {}x{}, but the first frame is {width}x{height}; training needs one size",
+                    s.id, s.width, s.height
+                )));
+            }
+            let class = s.class_map.clone().ok_or_else(|| {
+                EvalError::Options(format!(
+                    "frame {}: no class map (the semantic loss needs one)",
+                    s.id
+                ))
+            })?;
+            if let Some(&bad) = class.iter().find(|&&c| c as usize >= palette.len()) {
+                return Err(EvalError::Options(format!(
+                    "frame {}: class id {bad}, but the model's palette has {} colours",
+                    s.id,
+                    palette.len()
+                )));
+            }
+            let raw: Vec<f32> = s
+                .raw_depth_m
+                .iter()
+                .map(|&d| {
+                    if d >= range.min_m && d <= range.max_m {
+                        d
+                    } else {
+                        f32::NAN
+                    }
+                })
+                .collect();
+            let filled = model_input_depth(&raw, s.width, s.height, range);
+            frames.push(Frame {
+                rgb: s.rgb,
+                depth_in: filled.iter().map(|&d| normalise(d, range)).collect(),
+                depth_gt: s
+                    .gt_depth_m
+                    .iter()
+                    .map(|&d| {
+                        if d >= range.min_m && d <= range.max_m {
+                            normalise(d, range)
+                        } else {
+                            f32::NAN
+                        }
+                    })
+                    .collect(),
+                class,
+            });
+            progress.inc(1);
+        }
+        Ok(Self {
+            frames,
+            width,
+            height,
+            palette: palette
+                .iter()
+                .map(|c| c.map(|v| v as f32 / 255.0 * 2.0 - 1.0))
+                .collect(),
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.frames.is_empty()
+    }
+
+    /// `n` random crops of size `crop` (w, h), each flipped left-right with probability 1/2.
+    pub fn batch(
+        &self,
+        rng: &mut Rng,
+        n: usize,
+        crop: (usize, usize),
+        device: &Device,
+    ) -> candle_core::Result<DepthBatch> {
+        let (cw, ch) = crop;
+        let px = cw * ch;
+        let mut rgb = vec![0f32; n * 3 * px];
+        let mut depth_in = vec![0f32; n * 3 * px];
+        let mut depth_gt = vec![0f32; n * px];
+        let mut valid = vec![0f32; n * px];
+        let mut sem = vec![0f32; n * 3 * px];
+        for b in 0..n {
+            let f = &self.frames[rng.int(0, self.frames.len() as u32 - 1) as usize];
+            let x0 = rng.int(0, (self.width - cw) as u32) as usize;
+            let y0 = rng.int(0, (self.height - ch) as u32) as usize;
+            let flip = rng.chance(0.5);
+            for y in 0..ch {
+                for x in 0..cw {
+                    let sx = if flip { x0 + cw - 1 - x } else { x0 + x };
+                    let src = (y0 + y) * self.width + sx;
+                    let dst = y * cw + x;
+                    let colour = self.palette[f.class[src] as usize];
+                    for c in 0..3 {
+                        rgb[(b * 3 + c) * px + dst] = f.rgb[3 * src + c] as f32 / 255.0 * 2.0 - 1.0;
+                        depth_in[(b * 3 + c) * px + dst] = f.depth_in[src];
+                        sem[(b * 3 + c) * px + dst] = colour[c];
+                    }
+                    let g = f.depth_gt[src];
+                    if g.is_finite() {
+                        depth_gt[b * px + dst] = g;
+                        valid[b * px + dst] = 1.0;
+                    }
+                }
+            }
+        }
+        Ok(DepthBatch {
+            rgb: Tensor::from_vec(rgb, (n, 3, ch, cw), device)?,
+            depth_in: Tensor::from_vec(depth_in, (n, 3, ch, cw), device)?,
+            depth_gt: Tensor::from_vec(depth_gt, (n, 1, ch, cw), device)?,
+            depth_valid: Tensor::from_vec(valid, (n, 1, ch, cw), device)?,
+            semantic_gt: Tensor::from_vec(sem, (n, 3, ch, cw), device)?,
+            semantic_valid: Tensor::ones((n, 1, ch, cw), candle_core::DType::F32, device)?,
+        })
+    }
+
+    /// The autoencoder's diet: for `n` crops, their RGB, ground-truth depth (holes taken from
+    /// the filled input), filled input depth and palette image, `[4n, 3, h, w]`.
+    pub fn vae_images(
+        &self,
+        rng: &mut Rng,
+        n: usize,
+        crop: (usize, usize),
+        device: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let b = self.batch(rng, n, crop, device)?;
+        let holes = (1.0 - &b.depth_valid)?;
+        let gt = ((&b.depth_gt * &b.depth_valid)? + (b.depth_in.narrow(1, 0, 1)? * holes)?)?
+            .repeat((1, 3, 1, 1))?;
+        Tensor::cat(&[&b.rgb, &gt, &b.depth_in, &b.semantic_gt], 0)
+    }
+}

@@ -1,0 +1,194 @@
+//! `didsee synth` -> `didsee train-vae` -> `didsee init-small` -> `didsee train` (with a
+//! resume) end to end, on a few tiny frames: every step's files, the log and the checkpoint
+//! index, and that the result loads and serves as a model folder.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn didsee(args: &[&str]) -> Output {
+    let o = Command::new(env!("CARGO_BIN_EXE_didsee"))
+        .args(args)
+        .env("DIDSEE_LOG", "warn")
+        .output()
+        .unwrap();
+    o
+}
+
+fn ok(args: &[&str]) -> String {
+    let o = didsee(args);
+    assert!(
+        o.status.success(),
+        "didsee {args:?} failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+fn log_lines(dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join("train_log.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// A VAE small enough for a debug-build test (x2 downsampling).
+const TINY_VAE: &str = r#"{"block_out_channels": [4, 8], "layers_per_block": 1,
+  "norm_num_groups": 4, "latent_channels": 4}"#;
+
+const TINY_UNET: &str = r#"{"in_channels": 12, "out_channels": 4,
+  "block_out_channels": [8, 16], "down_block_types": ["DownBlock2D", "CrossAttnDownBlock2D"],
+  "up_block_types": ["CrossAttnUpBlock2D", "UpBlock2D"], "layers_per_block": 1,
+  "attention_head_dim": [1, 2], "cross_attention_dim": 8, "norm_num_groups": 4,
+  "use_linear_projection": true, "class_embed_type": "projection",
+  "projection_class_embeddings_input_dim": 4}"#;
+
+#[test]
+fn synth_train_vae_init_train_and_resume_make_a_servable_model() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    let data = t.join("data");
+    ok(&[
+        "synth",
+        "--out",
+        p(&data),
+        "--count",
+        "4",
+        "--seed",
+        "5",
+        "--width",
+        "64",
+        "--height",
+        "64",
+    ]);
+    std::fs::write(t.join("vae.json"), TINY_VAE).unwrap();
+    std::fs::write(t.join("unet.json"), TINY_UNET).unwrap();
+
+    let vae_run = t.join("vae-run");
+    let out = ok(&[
+        "train-vae",
+        "--data",
+        p(&data),
+        "--out",
+        p(&vae_run),
+        "--config",
+        p(&t.join("vae.json")),
+        "--steps",
+        "2",
+        "--batch",
+        "1",
+        "--crop",
+        "64x64",
+        "--checkpoint-every",
+        "1",
+    ]);
+    assert!(out.contains("trained 2 steps"), "{out}");
+    assert_eq!(log_lines(&vae_run).len(), 2);
+    assert!(vae_run
+        .join("model/vae/diffusion_pytorch_model.safetensors")
+        .exists());
+
+    let init = t.join("init");
+    ok(&[
+        "init-small",
+        "--vae",
+        p(&vae_run.join("model")),
+        "--unet-config",
+        p(&t.join("unet.json")),
+        "--out",
+        p(&init),
+    ]);
+
+    let run = t.join("unet-run");
+    let train = |steps: &str, resume: bool| {
+        let mut args = vec![
+            "train",
+            "--data",
+            p(&data),
+            "--init",
+            p(&init),
+            "--out",
+            p(&run),
+            "--steps",
+            steps,
+            "--batch",
+            "1",
+            "--crop",
+            "64x64",
+            "--checkpoint-every",
+            "2",
+            "--lr",
+            "1e-3",
+        ];
+        if resume {
+            args.push("--resume");
+        }
+        didsee(&args)
+    };
+    let o = train("2", false);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // A second start without --resume refuses to mix two runs in one folder.
+    let again = train("3", false);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--resume"));
+    let o = train("3", true);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("resuming at step 2"));
+
+    let log = log_lines(&run);
+    let steps: Vec<u64> = log.iter().map(|e| e["step"].as_u64().unwrap()).collect();
+    assert_eq!(steps, vec![1, 2, 3]);
+    for e in &log {
+        for key in [
+            "loss",
+            "depth_l1",
+            "depth_l1_m",
+            "semantic_l1",
+            "lr",
+            "step_s",
+        ] {
+            assert!(e[key].as_f64().is_some_and(f64::is_finite), "{key} in {e}");
+        }
+    }
+    let latest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("latest.json")).unwrap()).unwrap();
+    assert_eq!(latest["step"], 3);
+    let ckpt = run.join(latest["checkpoint"].as_str().unwrap());
+    for f in [
+        "optimizer.safetensors",
+        "trainer_state.json",
+        "unet/config.json",
+        "didsee.json",
+    ] {
+        assert!(ckpt.join(f).exists(), "{f}");
+    }
+    // The final model/ is a plain model folder: the daemon's loader takes it.
+    let model = run.join("model");
+    assert!(!model.join("optimizer.safetensors").exists());
+    let m = didsee_model::DidSee::load(
+        &model,
+        &candle_core::Device::Cpu,
+        &didsee_model::LoadOptions::default(),
+    )
+    .unwrap();
+    assert_eq!(m.config.palette.len(), 4);
+
+    // Bad input names the flag.
+    let bad = didsee(&[
+        "train",
+        "--data",
+        p(&data),
+        "--init",
+        p(&init),
+        "--out",
+        p(&t.join("x")),
+        "--crop",
+        "60x64",
+    ]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--crop 60x64"));
+}
