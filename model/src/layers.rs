@@ -1,11 +1,13 @@
-//! The layers whose fastest candle path either records no gradient or is slow on CPU, each
+//! The layers whose stock candle path either records no gradient or is slow on CPU, each
 //! choosing its implementation per call.
 //!
-//! - Inference (no tensor in the op tracks a gradient, f32 on CPU): the direct kernels of
-//!   [`crate::kernels`] for convolutions and GroupNorm, candle's fused LayerNorm and
-//!   `softmax_last_dim`.
-//! - Training (the input or the weights are `Var`s or depend on them): differentiable
-//!   formulations. candle's fused LayerNorm and `softmax_last_dim` record NO backward, so a
+//! - Convolutions with few input channels and every GroupNorm (f32, CPU) run this project's
+//!   direct kernels ([`crate::kernels`]) as candle custom ops with hand-written backward
+//!   passes (tested against candle's own): candle's im2col convolution and its composed
+//!   GroupNorm backward (strided reductions) were the slowest parts of both inference and
+//!   training here. Wider convolutions use candle's.
+//! - LayerNorm and softmax: candle's fused kernels when no tensor in the op tracks a gradient;
+//!   differentiable formulations when one does, because the fused ones record NO backward and a
 //!   model using them trains silently wrong (`../shared/notes/candle.md`).
 
 use candle_core::{DType, Device, Module, Tensor, D};
