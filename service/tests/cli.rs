@@ -43,7 +43,7 @@ fn unknown_backend_lists_the_allowed_ones() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         err.contains("--backend magic")
-            && err.contains("didsee (with --model DIR), fill, nearest, noop"),
+            && err.contains("didsee (the embedded model, or --model DIR), fill, nearest, noop"),
         "{err}"
     );
 }
