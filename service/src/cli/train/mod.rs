@@ -75,6 +75,24 @@ pub(crate) fn parse_crop(s: &str) -> Result<(usize, usize)> {
     Ok((w, h))
 }
 
+/// `MIN,MAX` metres with 0 <= MIN < MAX.
+pub(crate) fn parse_range(s: &str) -> Result<didsee_proto::DepthRange> {
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f32>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("--range {s}: expected MIN,MAX in metres"))?;
+    match v[..] {
+        [lo, hi] if lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo < hi => {
+            Ok(didsee_proto::DepthRange {
+                min_m: lo,
+                max_m: hi,
+            })
+        }
+        _ => bail!("--range {s}: expected MIN,MAX metres with 0 <= MIN < MAX"),
+    }
+}
+
 #[derive(Args, Debug)]
 pub struct InitSmallArgs {
     /// A folder holding the trained autoencoder in `vae/` (train-vae's OUT/model).
@@ -105,25 +123,20 @@ pub fn train_vae(a: vae::TrainVaeArgs) -> Result<()> {
 }
 
 pub fn init_small(a: InitSmallArgs) -> Result<()> {
-    let r: Vec<f32> = a
-        .range
-        .split(',')
-        .map(|p| p.trim().parse::<f32>())
-        .collect::<Result<_, _>>()
-        .with_context(|| format!("--range {}: expected MIN,MAX metres", a.range))?;
-    let [lo, hi] = r[..] else {
-        bail!("--range {}: expected MIN,MAX metres", a.range);
-    };
-    if !(lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo < hi) {
-        bail!("--range {}: expected 0 <= MIN < MAX", a.range);
-    }
+    let range = parse_range(&a.range)?;
     let unet = match &a.unet_config {
         Some(p) => Some(
             std::fs::read_to_string(p).with_context(|| format!("--unet-config {}", p.display()))?,
         ),
         None => None,
     };
-    didsee_model::small::init_folder(&a.vae, unet.as_deref(), &a.out, [lo, hi], a.seed)?;
+    didsee_model::small::init_folder(
+        &a.vae,
+        unet.as_deref(),
+        &a.out,
+        [range.min_m, range.max_m],
+        a.seed,
+    )?;
     println!(
         "wrote {} (small DidSee: random UNet, VAE from {}); train it with `didsee train --init {} ...`",
         a.out.display(),

@@ -12,13 +12,12 @@ use didsee_model::folder::ModelSource;
 use didsee_model::train::optim::{AdamW, AdamWConfig};
 use didsee_model::train::vae::VaeTrainer;
 use didsee_model::train::{accumulate, named_vars};
-use didsee_proto::DepthRange;
 use didsee_service::eval::{self, OpenOptions};
 use didsee_service::train::{check_crop, TrainingSet};
 use serde_json::json;
 
 use super::run::{latest, progress, save_checkpoint, step_rng, TrainLog, TrainerState};
-use super::{parse_crop, Common};
+use super::{parse_crop, parse_range, Common};
 
 #[derive(Args, Debug)]
 pub struct TrainVaeArgs {
@@ -35,21 +34,6 @@ pub struct TrainVaeArgs {
     lr: f64,
     #[command(flatten)]
     common: Common,
-}
-
-fn parse_range(s: &str) -> Result<DepthRange> {
-    let v: Vec<f32> = s
-        .split(',')
-        .map(|p| p.trim().parse::<f32>())
-        .collect::<Result<_, _>>()
-        .with_context(|| format!("--range {s}: expected MIN,MAX in metres"))?;
-    match v[..] {
-        [lo, hi] if lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo < hi => Ok(DepthRange {
-            min_m: lo,
-            max_m: hi,
-        }),
-        _ => bail!("--range {s}: expected MIN,MAX metres with 0 <= MIN < MAX"),
-    }
 }
 
 impl TrainVaeArgs {
