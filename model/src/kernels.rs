@@ -145,6 +145,18 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
     out
 }
 
+/// Mean and 1/sqrt(variance + eps) of one (sample, group) block, with f64 sums.
+fn group_stats(xs: &[f32], eps: f64) -> (f64, f64) {
+    let (mut sum, mut sq) = (0f64, 0f64);
+    for &v in xs {
+        sum += v as f64;
+        sq += (v as f64) * (v as f64);
+    }
+    let n = xs.len() as f64;
+    let mean = sum / n;
+    (mean, 1.0 / ((sq / n - mean * mean).max(0.0) + eps).sqrt())
+}
+
 /// GroupNorm over [B, C, N] (N = spatial size), optionally followed by SiLU: one pass for the
 /// statistics (f64 sums) and one for the output, per (sample, group) task.
 #[allow(clippy::too_many_arguments)]
@@ -167,15 +179,7 @@ pub fn group_norm(
         .enumerate()
         .for_each(|(bg, (o, xs))| {
             let g = bg % groups;
-            let (mut sum, mut sq) = (0f64, 0f64);
-            for &v in xs {
-                sum += v as f64;
-                sq += (v as f64) * (v as f64);
-            }
-            let n = xs.len() as f64;
-            let mean = sum / n;
-            let var = (sq / n - mean * mean).max(0.0);
-            let rstd = 1.0 / (var + eps).sqrt();
+            let (mean, rstd) = group_stats(xs, eps);
             for c in 0..per_group {
                 let ch = g * per_group + c;
                 let a = (rstd * weight[ch] as f64) as f32;
@@ -329,14 +333,8 @@ pub fn group_norm_backward(
         .enumerate()
         .map(|(bg, (gxs, (xs, gos)))| {
             let g = bg % groups;
-            let (mut sum, mut sq) = (0f64, 0f64);
-            for &v in xs {
-                sum += v as f64;
-                sq += (v as f64) * (v as f64);
-            }
+            let (mean, rstd) = group_stats(xs, eps);
             let n = xs.len() as f64;
-            let mean = sum / n;
-            let rstd = 1.0 / ((sq / n - mean * mean).max(0.0) + eps).sqrt();
             let (mut dw, mut db) = (vec![0f32; per_group], vec![0f32; per_group]);
             // First pass: dL/dy after the SiLU, the weight/bias sums and the two means the
             // input gradient needs.
