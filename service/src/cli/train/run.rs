@@ -12,7 +12,7 @@ use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
@@ -58,6 +58,24 @@ pub fn latest(out: &Path) -> Result<Option<(PathBuf, TrainerState)>> {
     let state: TrainerState = serde_json::from_str(&text)
         .with_context(|| format!("{}: malformed", state_path.display()))?;
     Ok(Some((dir, state)))
+}
+
+/// Where a run starts: the latest checkpoint of `out` with `--resume`, or `None` for a fresh
+/// start. A resume without a checkpoint, or a fresh start over an existing run, is refused
+/// (two runs must not mix their checkpoints and logs).
+pub fn resume_point(out: &Path, resume: bool) -> Result<Option<(PathBuf, TrainerState)>> {
+    match (resume, latest(out)?) {
+        (true, Some(found)) => Ok(Some(found)),
+        (true, None) => bail!(
+            "--resume: {} holds no checkpoint (latest.json); start without --resume",
+            out.display()
+        ),
+        (false, Some(_)) => bail!(
+            "--out {} already holds a training run; pass --resume to continue it, or choose another --out",
+            out.display()
+        ),
+        (false, None) => Ok(None),
+    }
 }
 
 /// Writes a checkpoint with `write` into a temporary folder, renames it into place, points

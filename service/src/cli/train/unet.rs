@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use candle_core::Device;
 use clap::Args;
 use didsee_model::folder::ModelSource;
@@ -17,7 +17,8 @@ use didsee_service::train::{check_crop, TrainingSet};
 use serde_json::json;
 
 use super::run::{
-    copy_model_folder, latest, progress, save_checkpoint, step_rng, TrainLog, TrainerState,
+    copy_model_folder, latest, progress, resume_point, save_checkpoint, step_rng, TrainLog,
+    TrainerState,
 };
 use super::{parse_crop, Common};
 
@@ -47,18 +48,9 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let c = &a.common;
     let crop = parse_crop(&c.crop)?;
     std::fs::create_dir_all(&c.out).with_context(|| format!("--out {}", c.out.display()))?;
-    let resumed = latest(&c.out)?;
-    let (source_dir, mut state) = match (c.resume, resumed) {
-        (true, Some((dir, state))) => (dir, state),
-        (true, None) => bail!(
-            "--resume: {} holds no checkpoint (latest.json); start without --resume",
-            c.out.display()
-        ),
-        (false, Some(_)) => bail!(
-            "--out {} already holds a training run; pass --resume to continue it, or choose another --out",
-            c.out.display()
-        ),
-        (false, None) => (
+    let (source_dir, mut state) = match resume_point(&c.out, c.resume)? {
+        Some(found) => found,
+        None => (
             a.init.clone(),
             TrainerState {
                 step: 0,

@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
 use clap::Args;
 use didsee_model::folder::ModelSource;
@@ -16,7 +16,7 @@ use didsee_service::eval::{self, OpenOptions};
 use didsee_service::train::{check_crop, TrainingSet};
 use serde_json::json;
 
-use super::run::{latest, progress, save_checkpoint, step_rng, TrainLog, TrainerState};
+use super::run::{progress, resume_point, save_checkpoint, step_rng, TrainLog, TrainerState};
 use super::{parse_crop, parse_range, Common};
 
 #[derive(Args, Debug)]
@@ -48,21 +48,13 @@ pub fn run(a: TrainVaeArgs) -> Result<()> {
     let range = parse_range(&a.range)?;
     std::fs::create_dir_all(&c.out).with_context(|| format!("--out {}", c.out.display()))?;
     let device = Device::Cpu;
-    let (mut trainer, mut state, resumed_from) = match (c.resume, latest(&c.out)?) {
-        (true, Some((dir, state))) => (
+    let (mut trainer, mut state, resumed_from) = match resume_point(&c.out, c.resume)? {
+        Some((dir, state)) => (
             VaeTrainer::load(ModelSource::Dir(&dir), &device)?,
             state,
             Some(dir),
         ),
-        (true, None) => bail!(
-            "--resume: {} holds no checkpoint (latest.json); start without --resume",
-            c.out.display()
-        ),
-        (false, Some(_)) => bail!(
-            "--out {} already holds a training run; pass --resume to continue it, or choose another --out",
-            c.out.display()
-        ),
-        (false, None) => {
+        None => {
             let config = match &a.config {
                 Some(p) => didsee_model::folder::read_json(p)?,
                 None => didsee_model::small::vae_config()?,
