@@ -34,6 +34,10 @@ pub struct ClientOptions {
     /// Size of the first shared-memory request segment; it grows (power of two) when a larger
     /// frame is loaned, so this only saves the first reallocation.
     pub initial_request_bytes: usize,
+    /// How long `wait` polls for the answer (yielding the CPU between polls) before it sleeps
+    /// on the daemon's reply event: an answer that comes within this window costs no wake-up.
+    /// Zero: sleep at once.
+    pub spin: Duration,
 }
 
 impl Default for ClientOptions {
@@ -41,6 +45,7 @@ impl Default for ClientOptions {
         Self {
             timeout: Duration::from_secs(60),
             initial_request_bytes: RequestLayout::new(640, 480, DepthEncoding::F32Metres).total_len,
+            spin: Duration::from_micros(500),
         }
     }
 }
@@ -394,6 +399,13 @@ impl Pending<'_> {
 
     pub fn wait_for(self, timeout: Duration) -> Result<Answer, ClientError> {
         let deadline = self.sent_at + timeout;
+        let spin_until = Instant::now() + self.client.options.spin.min(timeout);
+        while Instant::now() < spin_until {
+            if let Some(answer) = self.try_receive()? {
+                return Ok(answer);
+            }
+            std::thread::yield_now();
+        }
         loop {
             if let Some(answer) = self.try_receive()? {
                 return Ok(answer);

@@ -1,12 +1,12 @@
 //! Attention: multi-head (self, text cross, and DidSee's cross-task joint self-attention), the
 //! transformer block and the spatial transformer of the UNet, and the VAE's attention block.
 
-use candle_core::{Module, Tensor, D};
+use candle_core::{Module, Tensor};
 use candle_nn::{linear, linear_no_bias, Linear, VarBuilder};
 
 use crate::blocks::conv1x1;
 use crate::error::Result;
-use crate::layers::{group_norm, layer_norm, softmax_last_dim, GroupNorm, LayerNorm};
+use crate::layers::{geglu, group_norm, layer_norm, softmax_last_dim, GroupNorm, LayerNorm};
 
 /// Where a self-attention layer takes its keys and values from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -115,13 +115,7 @@ impl FeedForward {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let h = self.proj.forward(x)?;
-        let half = h.dim(D::Minus1)? / 2;
-        let (hidden, gate) = (
-            h.narrow(D::Minus1, 0, half)?,
-            h.narrow(D::Minus1, half, half)?,
-        );
-        Ok(self.out.forward(&(hidden * gate.gelu_erf()?)?)?)
+        Ok(self.out.forward(&geglu(&self.proj.forward(x)?)?)?)
     }
 }
 

@@ -347,9 +347,6 @@ impl VaeConfig {
         if self.use_quant_conv == Some(false) || self.use_post_quant_conv == Some(false) {
             return Err(unsupported(F, "use_quant_conv", false, "true (SD layout)"));
         }
-        if self.mid_block_add_attention == Some(false) {
-            return Err(unsupported(F, "mid_block_add_attention", false, "true"));
-        }
         if self
             .block_out_channels
             .iter()

@@ -146,6 +146,76 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
 }
 
 /// Mean and 1/sqrt(variance + eps) of one (sample, group) block, with f64 sums.
+/// im2col of a square-kernel convolution: `[Cin * k * k, B * Ho * Wo]` (row `(ci, ky, kx)`,
+/// column `(b, oy, ox)`), so the convolution is one gemm `[Cout, Cin*k*k] x cols`. Each row
+/// is built from whole row copies of zero-padded planes (candle's im2col moves one element
+/// at a time with bounds checks, a third of the small UNet's convolution time).
+pub fn im2col(x: &[f32], s: ConvShape) -> Vec<f32> {
+    let (ho, wo) = s.out_size();
+    let (k, st, p) = (s.kernel, s.stride, s.padding);
+    let (hp, wp) = (s.height + 2 * p, s.width + 2 * p);
+    let mut xp = vec![0f32; s.batch * s.cin * hp * wp];
+    for (src, dst) in x
+        .chunks_exact(s.height * s.width)
+        .zip(xp.chunks_exact_mut(hp * wp))
+    {
+        for (y, row) in src.chunks_exact(s.width).enumerate() {
+            let d = (y + p) * wp + p;
+            dst[d..d + s.width].copy_from_slice(row);
+        }
+    }
+    let n = ho * wo;
+    let mut cols = vec![0f32; s.cin * k * k * s.batch * n];
+    cols.par_chunks_mut(s.batch * n)
+        .enumerate()
+        .for_each(|(r, row)| {
+            let (ci, ky, kx) = (r / (k * k), (r / k) % k, r % k);
+            for (b, out) in row.chunks_exact_mut(n).enumerate() {
+                let plane = &xp[(b * s.cin + ci) * hp * wp..][..hp * wp];
+                for (oy, o) in out.chunks_exact_mut(wo).enumerate() {
+                    let line = &plane[(oy * st + ky) * wp + kx..];
+                    if st == 1 {
+                        o.copy_from_slice(&line[..wo]);
+                    } else {
+                        for (ox, v) in o.iter_mut().enumerate() {
+                            *v = line[ox * st];
+                        }
+                    }
+                }
+            }
+        });
+    cols
+}
+
+/// diffusers' GEGLU over rows of `2 * half` values: `row[..half] * gelu(row[half..])`, the
+/// exact (erf) GELU.
+pub fn geglu(h: &[f32], half: usize) -> Vec<f32> {
+    let mut out = vec![0f32; h.len() / 2];
+    out.par_chunks_mut(half.max(1) * 64)
+        .zip(h.par_chunks(2 * half.max(1) * 64))
+        .for_each(|(o, x)| {
+            for (orow, xrow) in o.chunks_exact_mut(half).zip(x.chunks_exact(2 * half)) {
+                let (hidden, gate) = xrow.split_at(half);
+                for ((y, &a), &g) in orow.iter_mut().zip(hidden).zip(gate) {
+                    *y = a * 0.5 * g * (1.0 + erf(g * std::f32::consts::FRAC_1_SQRT_2));
+                }
+            }
+        });
+    out
+}
+
+/// erf by Abramowitz & Stegun 7.1.26 (absolute error below 1.5e-7, f32's own resolution
+/// near 1): one exp instead of libm's branchy erff.
+fn erf(x: f32) -> f32 {
+    let a = x.abs();
+    let t = 1.0 / (1.0 + 0.327_591_1 * a);
+    let poly = ((((1.061_405_4 * t - 1.453_152_1) * t + 1.421_413_8) * t - 0.284_496_72) * t
+        + 0.254_829_6)
+        * t;
+    let y = 1.0 - poly * (-a * a).exp();
+    y.copysign(x)
+}
+
 fn group_stats(xs: &[f32], eps: f64) -> (f64, f64) {
     let (mut sum, mut sq) = (0f64, 0f64);
     for &v in xs {

@@ -51,7 +51,8 @@ impl Conv2d {
             .all(|t| matches!(t.device(), Device::Cpu) && t.dtype() == DType::F32);
         let training = x.track_op() || self.weight.track_op();
         // Measured on 2 cores: in inference the direct kernel wins on long rows with few input
-        // channels (full-resolution VAE layers, 2-3x) and gemm wins elsewhere; candle's
+        // channels (full-resolution VAE layers, 2-3x) and im2col + gemm elsewhere (this
+        // project's im2col: candle's took the small UNet from 120 to 185-220 ms); candle's
         // convolution backward (conv_transpose + a vec_dot convolution) is slower than the
         // direct gradients at every size up to 32 input channels.
         let taps = cin * kh * kw;
@@ -84,11 +85,46 @@ impl Conv2d {
                 },
             )?);
         }
+        if cpu_f32 && !training && kh == kw && kh > 1 && c.groups == 1 && c.dilation == 1 {
+            return self.forward_im2col(x);
+        }
         let y = x.conv2d(&self.weight, c.padding, c.stride, c.dilation, c.groups)?;
         Ok(match &self.bias {
             Some(bias) => y.broadcast_add(&bias.reshape((1, cout, 1, 1))?)?,
             None => y,
         })
+    }
+}
+
+impl Conv2d {
+    /// Inference: [`kernels::im2col`] and one gemm over the whole batch.
+    fn forward_im2col(&self, x: &Tensor) -> Result<Tensor> {
+        let (cout, cin, k, _) = self.weight.dims4()?;
+        let (b, _, h, w) = x.dims4()?;
+        let shape = ConvShape {
+            batch: b,
+            cin,
+            cout,
+            height: h,
+            width: w,
+            kernel: k,
+            stride: self.config.stride,
+            padding: self.config.padding,
+        };
+        let (ho, wo) = shape.out_size();
+        let cols = Tensor::from_vec(
+            kernels::im2col(&values(x)?, shape),
+            (cin * k * k, b * ho * wo),
+            x.device(),
+        )?;
+        let y = self.weight.reshape((cout, cin * k * k))?.matmul(&cols)?;
+        let y = match &self.bias {
+            Some(bias) => y.broadcast_add(&bias.reshape((cout, 1))?)?,
+            None => y,
+        };
+        Ok(y.reshape((cout, b, ho, wo))?
+            .transpose(0, 1)?
+            .contiguous()?)
     }
 }
 
@@ -390,6 +426,27 @@ pub fn layer_norm(dim: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
     })
 }
 
+/// diffusers' GEGLU on the last dimension (2n wide): `h[..., :n] * gelu_erf(h[..., n:])`.
+/// Fused into one pass when no gradient is recorded: candle's version runs libm's erf per
+/// element over a strided half and then a second pass, about 13% of the small UNet's time.
+pub fn geglu(h: &Tensor) -> Result<Tensor> {
+    let half = h.dim(D::Minus1)? / 2;
+    let cpu_f32 = matches!(h.device(), Device::Cpu) && h.dtype() == DType::F32;
+    if !cpu_f32 || h.track_op() {
+        let (hidden, gate) = (
+            h.narrow(D::Minus1, 0, half)?,
+            h.narrow(D::Minus1, half, half)?,
+        );
+        return Ok((hidden * gate.gelu_erf()?)?);
+    }
+    let mut dims = h.dims().to_vec();
+    if let Some(last) = dims.last_mut() {
+        *last = half;
+    }
+    let out = kernels::geglu(&values(h)?, half);
+    Ok(Tensor::from_vec(out, dims, h.device())?)
+}
+
 /// Softmax over the last dimension: fused when no gradient is recorded.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     Ok(if x.track_op() {
@@ -403,6 +460,18 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 mod tests {
     use super::*;
     use candle_nn::VarMap;
+
+    #[test]
+    fn fused_geglu_matches_candles_exact_gelu() {
+        let dev = Device::Cpu;
+        let h = (Tensor::randn(0f32, 2.0, (3, 5, 2 * 24), &dev).unwrap() * 2.0).unwrap();
+        let fused = geglu(&h).unwrap();
+        let (a, g) = (h.narrow(2, 0, 24).unwrap(), h.narrow(2, 24, 24).unwrap());
+        let reference = (a * g.gelu_erf().unwrap()).unwrap();
+        assert_eq!(fused.dims(), &[3, 5, 24]);
+        let err = max_abs(&fused, &reference);
+        assert!(err < 1e-5, "max abs error {err}");
+    }
 
     fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
         (a - b)
@@ -442,6 +511,33 @@ mod tests {
                 .conv2d(&wt, padding, stride, 1, 1)
                 .unwrap()
                 .broadcast_add(&b.reshape((1, 4, 1, 1)).unwrap())
+                .unwrap();
+            assert_eq!(ours.dims(), want.dims(), "k{k} s{stride} p{padding}");
+            let e = max_abs(&ours, &want);
+            assert!(e < 1e-4, "k{k} s{stride} p{padding}: {e}");
+        }
+    }
+
+    /// Wide inputs (more taps than the direct kernel takes) go through im2col + gemm.
+    #[test]
+    fn im2col_convolution_matches_candle() {
+        let dev = Device::Cpu;
+        for (k, stride, padding, h, w) in [(3, 1, 1, 10, 8), (3, 2, 1, 8, 10), (3, 2, 0, 9, 7)] {
+            let x = Tensor::randn(0f32, 1., (2, 20, h, w), &dev).unwrap();
+            let wt = Tensor::randn(0f32, 1., (6, 20, k, k), &dev).unwrap();
+            let b = Tensor::randn(0f32, 1., 6, &dev).unwrap();
+            let cfg = Conv2dConfig {
+                padding,
+                stride,
+                ..Default::default()
+            };
+            let ours = Conv2d::new(wt.clone(), Some(b.clone()), cfg)
+                .forward(&x)
+                .unwrap();
+            let want = x
+                .conv2d(&wt, padding, stride, 1, 1)
+                .unwrap()
+                .broadcast_add(&b.reshape((1, 6, 1, 1)).unwrap())
                 .unwrap();
             assert_eq!(ours.dims(), want.dims(), "k{k} s{stride} p{padding}");
             let e = max_abs(&ours, &want);

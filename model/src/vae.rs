@@ -14,21 +14,34 @@ const VAE_EPS: f64 = 1e-6;
 
 struct VaeMid {
     resnet_in: ResnetBlock2D,
-    attention: SpatialSelfAttention,
+    /// `None` when the config sets `mid_block_add_attention: false`: the autoencoder is then
+    /// fully convolutional, so what it learns on small crops holds at any image size.
+    attention: Option<SpatialSelfAttention>,
     resnet_out: ResnetBlock2D,
 }
 
 impl VaeMid {
-    fn new(vb: VarBuilder, c: usize, groups: usize) -> Result<Self> {
+    fn new(vb: VarBuilder, c: usize, groups: usize, attention: bool) -> Result<Self> {
         Ok(Self {
             resnet_in: ResnetBlock2D::new(vb.pp("resnets.0"), c, c, None, groups, VAE_EPS)?,
-            attention: SpatialSelfAttention::new(vb.pp("attentions.0"), c, groups, VAE_EPS)?,
+            attention: match attention {
+                true => Some(SpatialSelfAttention::new(
+                    vb.pp("attentions.0"),
+                    c,
+                    groups,
+                    VAE_EPS,
+                )?),
+                false => None,
+            },
             resnet_out: ResnetBlock2D::new(vb.pp("resnets.1"), c, c, None, groups, VAE_EPS)?,
         })
     }
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let x = self.resnet_in.forward(x, None)?;
-        let x = self.attention.forward(&x)?;
+        let x = match &self.attention {
+            Some(a) => a.forward(&x)?,
+            None => x,
+        };
         self.resnet_out.forward(&x, None)
     }
 }
@@ -64,6 +77,7 @@ impl Vae {
         let g = config.norm_num_groups;
         let lat = config.latent_channels;
         let layers = config.layers_per_block;
+        let mid_attention = config.mid_block_add_attention.unwrap_or(true);
 
         let ve = vb.pp("encoder");
         let mut down = Vec::new();
@@ -88,7 +102,7 @@ impl Vae {
         let encoder = Encoder {
             conv_in: conv3(ve.pp("conv_in"), config.in_channels, ch[0])?,
             down,
-            mid: VaeMid::new(ve.pp("mid_block"), last, g)?,
+            mid: VaeMid::new(ve.pp("mid_block"), last, g, mid_attention)?,
             norm_out: group_norm(g, last, VAE_EPS, ve.pp("conv_norm_out"))?,
             conv_out: conv3(ve.pp("conv_out"), last, 2 * lat)?,
         };
@@ -115,7 +129,7 @@ impl Vae {
         }
         let decoder = Decoder {
             conv_in: conv3(vd.pp("conv_in"), lat, last)?,
-            mid: VaeMid::new(vd.pp("mid_block"), last, g)?,
+            mid: VaeMid::new(vd.pp("mid_block"), last, g, mid_attention)?,
             up,
             norm_out: group_norm(g, ch[0], VAE_EPS, vd.pp("conv_norm_out"))?,
             conv_out: conv3(vd.pp("conv_out"), ch[0], config.out_channels)?,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ctypes
 import json
+import os
 import random
 import time
 from dataclasses import dataclass, field
@@ -73,11 +74,18 @@ class Completed:
 class Client:
     """A connection to one didsee daemon (one per thread or process)."""
 
-    def __init__(self, service: str = p.DEFAULT_SERVICE, timeout: float = 60.0):
+    def __init__(
+        self, service: str = p.DEFAULT_SERVICE, timeout: float = 60.0, spin: float = 0.0005
+    ):
         if not timeout > 0:
             raise ValueError(f"timeout: {timeout}; must be a positive number of seconds")
+        if not 0 <= spin <= 0.1:
+            raise ValueError(f"spin: {spin}; must be between 0 and 0.1 seconds")
         self.service = service
         self.timeout = float(timeout)
+        # Seconds to poll for an answer before sleeping on the reply event: an answer
+        # that comes within it costs no wake-up.
+        self.spin = float(spin)
         self._next_id = random.getrandbits(62) | 1
         self._conn = None
         iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
@@ -191,6 +199,12 @@ class Client:
     def _wait(self, pending, request_id: int, t0: float):
         deadline = t0 + self.timeout
         listener = self._conn["listener"]
+        spin_until = time.perf_counter() + min(self.spin, self.timeout)
+        while time.perf_counter() < spin_until:
+            response = self._receive(pending, request_id)
+            if response is not None:
+                return response
+            os.sched_yield()
         while True:
             response = self._receive(pending, request_id)
             if response is not None:

@@ -14,8 +14,9 @@ use candle_nn::VarMap;
 
 use crate::error::{ModelError, Result};
 
-/// Mean of `|a - b|` over the pixels where `mask` [B, 1, H, W] is 1 (broadcast over channels).
-/// Zero (with a gradient of zero) when the mask is empty.
+/// Mean of `|a - b|` weighted per pixel by `mask` [B, 1, H, W] (broadcast over channels): with
+/// a 0/1 mask, the mean over the pixels where it is 1. Zero (with a gradient of zero) when the
+/// mask is empty.
 pub fn masked_l1(a: &Tensor, b: &Tensor, mask: &Tensor) -> Result<Tensor> {
     let channels = a.dim(1)? as f64;
     let diff = (a - b)?.abs()?.broadcast_mul(mask)?;

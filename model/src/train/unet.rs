@@ -21,11 +21,12 @@ pub struct DepthBatch {
     pub depth_in: Tensor,
     /// Ground-truth depth, normalised the same way, 1 channel.
     pub depth_gt: Tensor,
-    /// 1 where the ground truth is valid, else 0; 1 channel.
+    /// Per-pixel loss weight, 0 where the ground truth is invalid (1 elsewhere in the paper's
+    /// recipe); 1 channel.
     pub depth_valid: Tensor,
     /// Class map as palette colours in [-1, 1], 3 channels.
     pub semantic_gt: Tensor,
-    /// 1 where the class is known (not "ignore"), 1 channel.
+    /// Per-pixel loss weight of the semantic term, 0 where the class is unknown; 1 channel.
     pub semantic_valid: Tensor,
 }
 

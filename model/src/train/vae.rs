@@ -38,7 +38,21 @@ impl VaeTrainer {
 
     /// Continues from a model folder's `vae/` (for `--resume`).
     pub fn load(src: ModelSource<'_>, device: &Device) -> Result<Self> {
-        let config: VaeConfig = src.json("vae/config.json")?;
+        Self::load_as(src, None, device)
+    }
+
+    /// A model folder's `vae/` weights under `config` (default: the folder's own). A config
+    /// may drop parts the folder has (`mid_block_add_attention: false` leaves the attention
+    /// weights unread); every tensor it does need must be in the folder.
+    pub fn load_as(
+        src: ModelSource<'_>,
+        config: Option<VaeConfig>,
+        device: &Device,
+    ) -> Result<Self> {
+        let config = match config {
+            Some(c) => c,
+            None => src.json("vae/config.json")?,
+        };
         let t = Self::new(config, device)?;
         let file = src.weights_file("vae")?;
         let tensors = src.tensors(&file, device)?;
@@ -61,13 +75,26 @@ impl VaeTrainer {
     /// `images` [B, 3, H, W] in [-1, 1]; `noise` like the latent moments' first half
     /// (N(0, 1), drawn by the caller so a run is reproducible).
     pub fn losses(&self, images: &Tensor, noise: &Tensor) -> Result<VaeLosses> {
+        let weights = Tensor::ones(images.dim(0)?, DType::F32, images.device())?;
+        self.weighted_losses(images, noise, &weights)
+    }
+
+    /// As [`Self::losses`], with the reconstruction term a `weights` [B]-weighted mean over
+    /// the images (the decoder's capacity can go where inference needs it).
+    pub fn weighted_losses(
+        &self,
+        images: &Tensor,
+        noise: &Tensor,
+        weights: &Tensor,
+    ) -> Result<VaeLosses> {
         let lat = self.vae.config.latent_channels;
         let moments = self.vae.encode_moments(images)?;
         let mean = moments.narrow(1, 0, lat)?;
         let logvar = moments.narrow(1, lat, lat)?.clamp(-30f32, 20f32)?;
         let z = (&mean + (logvar.affine(0.5, 0.0)?.exp()? * noise)?)?;
         let recon = self.vae.decode(&z)?;
-        let reconstruction = (recon - images)?.abs()?.mean_all()?;
+        let per_image = (recon - images)?.abs()?.flatten_from(1)?.mean(1)?;
+        let reconstruction = ((per_image * weights)?.sum_all()? / weights.sum_all()?)?;
         let kl = ((mean.sqr()? + logvar.exp()?)? - 1.0)?
             .sub(&logvar)?
             .affine(0.5, 0.0)?
@@ -156,5 +183,45 @@ mod tests {
         let back = VaeTrainer::load(ModelSource::Dir(dir.path()), &dev).unwrap();
         let r2 = back.losses(&x, &noise).unwrap().reconstruction;
         assert!((r1 - r2).abs() < 1e-6, "{r1} vs {r2} after reload");
+    }
+
+    #[test]
+    fn weighted_reconstruction_is_the_weighted_mean_of_the_per_image_errors() {
+        let dev = Device::Cpu;
+        let t = VaeTrainer::new(config(), &dev).unwrap();
+        let x = Tensor::randn(0f32, 0.5, (2, 3, 16, 16), &dev).unwrap();
+        let noise = Tensor::zeros((2, 4, 8, 8), DType::F32, &dev).unwrap();
+        let one = |i: usize| {
+            t.losses(&x.narrow(0, i, 1).unwrap(), &noise.narrow(0, i, 1).unwrap())
+                .unwrap()
+                .reconstruction
+        };
+        let w = Tensor::new(&[3f32, 1.0], &dev).unwrap();
+        let both = t.weighted_losses(&x, &noise, &w).unwrap().reconstruction;
+        let expect = (3.0 * one(0) + one(1)) / 4.0;
+        assert!((both - expect).abs() < 1e-5, "{both} vs {expect}");
+    }
+
+    #[test]
+    fn a_vae_without_mid_attention_loads_from_one_with_it() {
+        let dev = Device::Cpu;
+        let dir = tempfile::tempdir().unwrap();
+        VaeTrainer::new(config(), &dev)
+            .unwrap()
+            .save(dir.path())
+            .unwrap();
+        let mut plain = config();
+        plain.mid_block_add_attention = Some(false);
+        let t = VaeTrainer::load_as(ModelSource::Dir(dir.path()), Some(plain), &dev).unwrap();
+        let names: Vec<String> = named_vars(&t.varmap)
+            .unwrap()
+            .into_iter()
+            .map(|v| v.0)
+            .collect();
+        assert!(!names.is_empty());
+        assert!(names.iter().all(|n| !n.contains("attentions")), "{names:?}");
+        let x = Tensor::randn(0f32, 0.5, (1, 3, 16, 16), &dev).unwrap();
+        let y = t.vae.decode(&t.vae.encode_mean(&x).unwrap()).unwrap();
+        assert_eq!(y.dims(), x.dims());
     }
 }

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
-use didsee_client::{Client, Frame};
+use didsee_client::{Client, ClientOptions, Frame};
 use didsee_proto::{Limits, RequestHeader, ResponseHeader, ResponseView};
 use didsee_service::backend::NoopBackend;
 use didsee_service::daemon::respond::{handle, Scratch};
@@ -60,6 +60,10 @@ pub struct TransportArgs {
     /// Measured round trips per client (after 20 warm-up ones).
     #[arg(long, default_value_t = 300)]
     requests: usize,
+    /// The daemon's and the clients' poll window before they sleep, microseconds (`serve
+    /// --spin-us`, `ClientOptions::spin`).
+    #[arg(long, default_value_t = 500)]
+    spin_us: u64,
 }
 
 pub fn run(cmd: BenchCommand) -> Result<()> {
@@ -184,8 +188,9 @@ fn frame_data(w: u32, h: u32) -> (Vec<u8>, Vec<u16>) {
     (rgb, depth)
 }
 
-fn start_daemon(service: &str, max_clients: usize) -> Result<DaemonChild> {
-    start_daemon_with(service, max_clients, &["--backend".into(), "noop".into()])
+fn start_daemon(service: &str, max_clients: usize, spin_us: u64) -> Result<DaemonChild> {
+    let args = ["--backend", "noop", "--spin-us", &spin_us.to_string()].map(String::from);
+    start_daemon_with(service, max_clients, &args)
 }
 
 fn start_daemon_with(service: &str, max_clients: usize, extra: &[String]) -> Result<DaemonChild> {
@@ -208,7 +213,13 @@ fn start_daemon_with(service: &str, max_clients: usize, extra: &[String]) -> Res
     bail!("the benchmark daemon exited before it was ready")
 }
 
-fn iceoryx_round_trips(service: &str, clients: usize, w: u32, h: u32, n: usize) -> Result<Row> {
+fn iceoryx_round_trips(
+    service: &str,
+    clients: usize,
+    (w, h): (u32, u32),
+    n: usize,
+    spin: Duration,
+) -> Result<Row> {
     let t = Instant::now();
     let handles: Vec<_> = (0..clients)
         .map(|_| {
@@ -216,7 +227,11 @@ fn iceoryx_round_trips(service: &str, clients: usize, w: u32, h: u32, n: usize) 
             std::thread::spawn(move || -> Result<(Vec<Duration>, Vec<Duration>)> {
                 let (rgb, depth) = frame_data(w, h);
                 let frame = Frame::realsense(w, h, &rgb, &depth, 0.001);
-                let mut client = Client::connect(&service)?;
+                let options = ClientOptions {
+                    spin,
+                    ..Default::default()
+                };
+                let mut client = Client::connect_with(&service, options)?;
                 let mut lat = Vec::with_capacity(n);
                 let mut work = Vec::with_capacity(n);
                 for i in 0..n + 20 {
@@ -421,7 +436,10 @@ fn transport(a: TransportArgs) -> Result<()> {
     };
     let max_clients = clients.iter().copied().max().unwrap_or(1);
     let service = format!("didsee/bench-{}", std::process::id());
-    let _daemon = start_daemon(&service, max_clients)?;
+    if a.spin_us > 100_000 {
+        bail!("--spin-us {}: must be in 0..=100000", a.spin_us);
+    }
+    let _daemon = start_daemon(&service, max_clients, a.spin_us)?;
     let dir = std::env::temp_dir().join(format!("didsee-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let sock = dir.join("uds.sock");
@@ -442,7 +460,8 @@ fn transport(a: TransportArgs) -> Result<()> {
                 .map_err(|_| anyhow::anyhow!("floor thread panicked"))?,
         );
         for &c in &clients {
-            rows.push(iceoryx_round_trips(&service, c, w, h, a.requests)?);
+            let spin = Duration::from_micros(a.spin_us);
+            rows.push(iceoryx_round_trips(&service, c, (w, h), a.requests, spin)?);
             rows.push(uds_round_trips(&sock, c, w, h, a.requests)?);
         }
     }

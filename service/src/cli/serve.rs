@@ -57,6 +57,10 @@ pub struct ServeArgs {
     /// Most same-size requests run in one backend call.
     #[arg(long, default_value_t = 4)]
     max_batch: usize,
+    /// After each request, poll this many microseconds for the next before sleeping (a
+    /// client in a loop is then served without a wake-up; 0 = always sleep).
+    #[arg(long, default_value_t = 500)]
+    spin_us: u64,
 }
 
 pub fn run(a: ServeArgs) -> Result<()> {
@@ -69,12 +73,16 @@ pub fn run(a: ServeArgs) -> Result<()> {
     if a.max_batch == 0 || a.max_batch > 64 {
         return Err(anyhow!("--max-batch {}: must be in 1..=64", a.max_batch));
     }
+    if a.spin_us > 100_000 {
+        return Err(anyhow!("--spin-us {}: must be in 0..=100000", a.spin_us));
+    }
     let backend = build(&a.backend.spec())?;
     let config = DaemonConfig {
         service: a.service,
         max_clients: a.max_clients,
         stream_topic: a.stream,
         max_batch: a.max_batch,
+        spin: std::time::Duration::from_micros(a.spin_us),
         ..Default::default()
     };
     serve(config, backend, || {

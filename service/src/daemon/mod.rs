@@ -46,6 +46,10 @@ pub struct DaemonConfig {
     pub shm_dir: PathBuf,
     /// Most same-size requests (of different clients, in turn) run in one backend call.
     pub max_batch: usize,
+    /// After a request, keep polling this long before sleeping on the WaitSet again: a
+    /// client in a loop sends its next frame within this window and is picked up without
+    /// the cost of a wake-up (zero: always sleep).
+    pub spin: Duration,
 }
 
 impl Default for DaemonConfig {
@@ -58,6 +62,7 @@ impl Default for DaemonConfig {
             housekeeping: Duration::from_millis(250),
             shm_dir: PathBuf::from("/dev/shm"),
             max_batch: 4,
+            spin: Duration::from_micros(500),
         }
     }
 }
@@ -266,10 +271,16 @@ pub fn serve(
     let mut last_housekeeping = Instant::now();
 
     // `busy`: the last turn did work, so look for more without sleeping (the zero-timeout
-    // poll still notices SIGINT/SIGTERM under constant load).
+    // poll still notices SIGINT/SIGTERM under constant load). Within `config.spin` of the
+    // last work it polls too, yielding the CPU between polls.
     let mut busy = false;
+    let mut last_work = Instant::now();
     loop {
-        let woke = if busy {
+        let spinning = !busy && last_work.elapsed() < config.spin;
+        if spinning {
+            std::thread::yield_now();
+        }
+        let woke = if busy || spinning {
             waitset.wait_and_process_once_with_timeout(
                 |_| CallbackProgression::Continue,
                 Duration::ZERO,
@@ -338,6 +349,9 @@ pub fn serve(
         }
         if let Some(s) = stream.as_mut() {
             busy |= stream_once(s, &config.limits, backend.as_mut(), &mut scratch);
+        }
+        if busy {
+            last_work = Instant::now();
         }
     }
     info!(served = counters.served, "shutting down");

@@ -30,6 +30,11 @@ pub struct TrainingSet {
     pub width: usize,
     pub height: usize,
     palette: Vec<[f32; 3]>,
+    /// Loss weight of object pixels (class id >= 1) relative to background, in both the depth
+    /// and the semantic term. The paper weighs every pixel alike (1.0); objects are a few
+    /// percent of a tabletop frame, and with equal weights a small model learns the table and
+    /// paints every object as background.
+    pub object_weight: f32,
 }
 
 /// A crop size for the UNet: multiples of 64 px (candle's nearest-upsampling backward needs
@@ -134,6 +139,7 @@ impl TrainingSet {
                 .iter()
                 .map(|c| c.map(|v| v as f32 / 255.0 * 2.0 - 1.0))
                 .collect(),
+            object_weight: 1.0,
         })
     }
 
@@ -160,6 +166,7 @@ impl TrainingSet {
         let mut depth_gt = vec![0f32; n * px];
         let mut valid = vec![0f32; n * px];
         let mut sem = vec![0f32; n * 3 * px];
+        let mut sem_weight = vec![1f32; n * px];
         for b in 0..n {
             let f = &self.frames[rng.int(0, self.frames.len() as u32 - 1) as usize];
             let x0 = rng.int(0, (self.width - cw) as u32) as usize;
@@ -170,7 +177,10 @@ impl TrainingSet {
                     let sx = if flip { x0 + cw - 1 - x } else { x0 + x };
                     let src = (y0 + y) * self.width + sx;
                     let dst = y * cw + x;
-                    let colour = self.palette[f.class[src] as usize];
+                    let class = f.class[src];
+                    let colour = self.palette[class as usize];
+                    let weight = if class >= 1 { self.object_weight } else { 1.0 };
+                    sem_weight[b * px + dst] = weight;
                     for c in 0..3 {
                         rgb[(b * 3 + c) * px + dst] = f.rgb[3 * src + c] as f32 / 255.0 * 2.0 - 1.0;
                         depth_in[(b * 3 + c) * px + dst] = f.depth_in[src];
@@ -179,7 +189,7 @@ impl TrainingSet {
                     let g = f.depth_gt[src];
                     if g.is_finite() {
                         depth_gt[b * px + dst] = g;
-                        valid[b * px + dst] = 1.0;
+                        valid[b * px + dst] = weight;
                     }
                 }
             }
@@ -190,7 +200,7 @@ impl TrainingSet {
             depth_gt: Tensor::from_vec(depth_gt, (n, 1, ch, cw), device)?,
             depth_valid: Tensor::from_vec(valid, (n, 1, ch, cw), device)?,
             semantic_gt: Tensor::from_vec(sem, (n, 3, ch, cw), device)?,
-            semantic_valid: Tensor::ones((n, 1, ch, cw), candle_core::DType::F32, device)?,
+            semantic_valid: Tensor::from_vec(sem_weight, (n, 1, ch, cw), device)?,
         })
     }
 
@@ -204,9 +214,85 @@ impl TrainingSet {
         device: &Device,
     ) -> candle_core::Result<Tensor> {
         let b = self.batch(rng, n, crop, device)?;
-        let holes = (1.0 - &b.depth_valid)?;
-        let gt = ((&b.depth_gt * &b.depth_valid)? + (b.depth_in.narrow(1, 0, 1)? * holes)?)?
+        // depth_valid is a loss weight; the autoencoder only needs where the GT exists.
+        let valid = b.depth_valid.gt(0f64)?.to_dtype(candle_core::DType::F32)?;
+        let holes = (1.0 - &valid)?;
+        let gt = ((&b.depth_gt * &valid)? + (b.depth_in.narrow(1, 0, 1)? * holes)?)?
             .repeat((1, 3, 1, 1))?;
         Tensor::cat(&[&b.rgb, &gt, &b.depth_in, &b.semantic_gt], 0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synth::{generate, SynthConfig};
+
+    fn tiny_set() -> (tempfile::TempDir, TrainingSet) {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = SynthConfig {
+            seed: 3,
+            count: 2,
+            width: 128,
+            height: 64,
+        };
+        generate(&cfg, dir.path(), 1, &|_| ()).unwrap();
+        let data = crate::eval::open("synthetic", dir.path(), &Default::default()).unwrap();
+        let range = DepthRange {
+            min_m: 0.3,
+            max_m: 1.5,
+        };
+        let palette = [[0, 0, 0], [255, 0, 255], [0, 255, 0], [255, 255, 0]];
+        let set = TrainingSet::load(data.as_ref(), range, &palette, None, &ProgressBar::hidden());
+        (dir, set.unwrap())
+    }
+
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    }
+
+    #[test]
+    fn object_weight_scales_object_pixels_only() {
+        let (_dir, mut set) = tiny_set();
+        let draw = |set: &TrainingSet| {
+            let mut rng = Rng::new(7);
+            set.batch(&mut rng, 2, (64, 64), &Device::Cpu).unwrap()
+        };
+        let plain = draw(&set);
+        set.object_weight = 5.0;
+        let weighted = draw(&set);
+        let (pv, wv) = (values(&plain.depth_valid), values(&weighted.depth_valid));
+        let (ps, ws) = (
+            values(&plain.semantic_valid),
+            values(&weighted.semantic_valid),
+        );
+        // The same crops: the palette image tells which pixels are objects (non-black).
+        let sem = values(&plain.semantic_gt);
+        let px = pv.len() / 2;
+        let mut objects = 0;
+        for i in 0..pv.len() {
+            let (b, p) = (i / px, i % px);
+            let object = (0..3).any(|c| sem[(b * 3 + c) * px + p] > -1.0);
+            assert!(pv[i] == 0.0 || pv[i] == 1.0, "the paper's weights are 0/1");
+            assert_eq!(ps[i], 1.0);
+            let expect = if object { 5.0 } else { 1.0 };
+            assert_eq!(ws[i], expect, "semantic weight at {i}");
+            assert_eq!(wv[i], pv[i] * expect, "depth weight at {i}");
+            objects += usize::from(object && pv[i] > 0.0);
+        }
+        assert!(
+            objects > 0,
+            "the crops hold object pixels with ground truth"
+        );
+        // The autoencoder's images do not depend on the loss weights.
+        let vae = |set: &TrainingSet| {
+            values(
+                &set.vae_images(&mut Rng::new(7), 2, (64, 64), &Device::Cpu)
+                    .unwrap(),
+            )
+        };
+        let heavy = vae(&set);
+        set.object_weight = 1.0;
+        assert_eq!(heavy, vae(&set));
     }
 }

@@ -31,6 +31,10 @@ pub struct TrainArgs {
     /// Weight of the semantic L1 term (the paper: 0.1).
     #[arg(long, default_value_t = 0.1)]
     semantic_weight: f64,
+    /// Loss weight of object pixels (class id >= 1) against background, in both terms (the
+    /// paper: 1). The logged losses are the weighted means.
+    #[arg(long, default_value_t = 1.0, value_parser = positive_weight)]
+    object_weight: f32,
     /// AdamW learning rate (the paper: 5e-5).
     #[arg(long, default_value_t = 5e-5)]
     lr: f64,
@@ -41,6 +45,13 @@ pub struct TrainArgs {
 impl TrainArgs {
     pub(super) fn common(&self) -> &Common {
         &self.common
+    }
+}
+
+fn positive_weight(s: &str) -> std::result::Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(w) if w.is_finite() && w > 0.0 => Ok(w),
+        _ => Err(format!("{s:?}: a finite number greater than 0")),
     }
 }
 
@@ -70,13 +81,14 @@ pub fn run(a: TrainArgs) -> Result<()> {
     };
     let dataset = eval::open(&c.dataset, &c.data, &OpenOptions::default())?;
     let pb = progress(0, 0, "loading", "frames");
-    let data = TrainingSet::load(
+    let mut data = TrainingSet::load(
         dataset.as_ref(),
         range,
         &trainer.model.config.palette,
         c.limit,
         &pb,
     )?;
+    data.object_weight = a.object_weight;
     pb.finish_and_clear();
     check_crop(crop, (data.width, data.height)).map_err(anyhow::Error::msg)?;
     let vars = named_vars(&trainer.varmap)?;

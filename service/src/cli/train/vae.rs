@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use clap::Args;
 use didsee_model::folder::ModelSource;
@@ -21,9 +21,14 @@ use super::{parse_crop, parse_range, Common};
 
 #[derive(Args, Debug)]
 pub struct TrainVaeArgs {
-    /// VAE config.json to train (default: the embedded model's small config).
+    /// VAE config.json to train (default: the embedded model's small config, or --init's).
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Start from the `vae/` weights of this model folder instead of fresh ones. With
+    /// --config, that config decides which of them are used (e.g. one with
+    /// `"mid_block_add_attention": false` drops the mid-block attention). Ignored with --resume.
+    #[arg(long)]
+    init: Option<PathBuf>,
     /// Depth range the depth images are normalised with, MIN,MAX metres.
     #[arg(long, default_value = "0.3,1.5")]
     range: String,
@@ -32,6 +37,11 @@ pub struct TrainVaeArgs {
     kl_weight: f64,
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
+    /// Reconstruction weight of the images the decoder produces at inference (ground-truth
+    /// depth, palette) against those that are only ever encoded (RGB, input depth), which
+    /// weigh 1.
+    #[arg(long, default_value_t = 1.0)]
+    output_weight: f32,
     #[command(flatten)]
     common: Common,
 }
@@ -56,11 +66,17 @@ pub fn run(a: TrainVaeArgs) -> Result<()> {
         ),
         None => {
             let config = match &a.config {
-                Some(p) => didsee_model::folder::read_json(p)?,
-                None => didsee_model::small::vae_config()?,
+                Some(p) => Some(didsee_model::folder::read_json(p)?),
+                None => None,
+            };
+            let trainer = match (&a.init, config) {
+                (Some(dir), config) => VaeTrainer::load_as(ModelSource::Dir(dir), config, &device)
+                    .with_context(|| format!("--init {}", dir.display()))?,
+                (None, Some(config)) => VaeTrainer::new(config, &device)?,
+                (None, None) => VaeTrainer::new(didsee_model::small::vae_config()?, &device)?,
             };
             (
-                VaeTrainer::new(config, &device)?,
+                trainer,
                 TrainerState {
                     step: 0,
                     seed: c.seed,
@@ -99,6 +115,21 @@ pub fn run(a: TrainVaeArgs) -> Result<()> {
         c.batch,
         c.steps
     );
+    if !(a.output_weight.is_finite() && a.output_weight > 0.0) {
+        bail!(
+            "--output-weight {}: a finite number greater than 0",
+            a.output_weight
+        );
+    }
+    // vae_images stacks [rgb; gt depth; input depth; palette], `batch` images each.
+    let weights = Tensor::from_vec(
+        [1.0, a.output_weight, 1.0, a.output_weight]
+            .iter()
+            .flat_map(|&w| std::iter::repeat_n(w, c.batch))
+            .collect::<Vec<f32>>(),
+        4 * c.batch,
+        &device,
+    )?;
     let mut log = TrainLog::open(&c.out)?;
     let pb = progress(c.steps, state.step, "train-vae", "steps");
     let lat = trainer.vae.config.latent_channels;
@@ -111,7 +142,7 @@ pub fn run(a: TrainVaeArgs) -> Result<()> {
         for _ in 0..c.accumulate {
             let images = data.vae_images(&mut rng, c.batch, crop, &device)?;
             let noise = Tensor::randn(0f32, 1f32, latent_shape(c.batch), &device)?;
-            let l = trainer.losses(&images, &noise)?;
+            let l = trainer.weighted_losses(&images, &noise, &weights)?;
             accumulate(
                 &mut grads,
                 l.total.backward()?,
