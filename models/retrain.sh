@@ -9,10 +9,13 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${WORK:-target/retrain}
+UNET3_STEPS=${UNET3_STEPS:-1600}
 cargo build --release -p didsee-service
 didsee=target/release/didsee
 resume() { [ -f "$1/latest.json" ] && echo --resume || true; }
 at_step() { [ -f "$1/latest.json" ] && grep -q "\"step\":$2}" "$1/latest.json"; }
+step_of() { if [ -f "$1/latest.json" ]; then grep -o '"step":[0-9]*' "$1/latest.json" | cut -d: -f2; else echo 0; fi; }
+reached() { [ "$(step_of "$1")" -ge "$2" ]; }
 
 [ -f "$WORK/train/dataset.json" ] || $didsee synth --out "$WORK/train" --count 2000 --seed 1
 [ -f "$WORK/heldout/dataset.json" ] || $didsee synth --out "$WORK/heldout" --count 200 --seed 2
@@ -43,7 +46,35 @@ fi
     --out "$WORK/unet2" --steps 700 --batch 2 --crop 320x192 --lr 3e-4 --checkpoint-every 50 \
     $(resume "$WORK/unet2")
 
+# 4. Autoencoder, stage 3: the stage-2 weights without the mid-block attention (fully
+#    convolutional, and 45 ms faster), 400 steps on 128x128 crops, 600 more with the decoder's
+#    inference outputs (GT depth, palette) weighted 4x, then 120 on 320x192.
+reached "$WORK/vae3" 400 || $didsee train-vae --data "$WORK/train" --init "$WORK/vae/model" \
+    --config models/vae-no-attention.json --out "$WORK/vae3" --steps 400 --batch 2 \
+    --crop 128x128 --lr 1e-3 --checkpoint-every 50 $(resume "$WORK/vae3")
+reached "$WORK/vae3" 1000 || $didsee train-vae \
+    --data "$WORK/train" --out "$WORK/vae3" --steps 1000 --batch 2 --crop 128x128 --lr 1e-3 \
+    --output-weight 4 --checkpoint-every 50 --resume
+reached "$WORK/vae3" 1120 || $didsee train-vae --data "$WORK/train" --out "$WORK/vae3" \
+    --steps 1120 --batch 2 --crop 320x192 --lr 5e-4 --output-weight 4 --checkpoint-every 40 \
+    --resume
+
+# 5. UNet, stage 3: the stage-2 UNet with the stage-3 autoencoder, object pixels weighted 4x;
+#    600 steps with the paper's semantic weight 0.1, then UNET3_STEPS in all at 0.5.
+if [ ! -d "$WORK/init3" ]; then
+  mkdir -p "$WORK/init3"
+  cp -r "$WORK/unet2/model/." "$WORK/init3/"
+  rm -rf "$WORK/init3/vae"
+  cp -r "$WORK/vae3/model/vae" "$WORK/init3/vae"
+fi
+reached "$WORK/unet3" 600 || $didsee train --data "$WORK/train" \
+    --init "$WORK/init3" --out "$WORK/unet3" --steps 600 --batch 2 --crop 320x192 --lr 3e-4 \
+    --object-weight 4 --checkpoint-every 50 $(resume "$WORK/unet3")
+reached "$WORK/unet3" "$UNET3_STEPS" || $didsee train --data "$WORK/train" --init "$WORK/init3" \
+    --out "$WORK/unet3" --steps "$UNET3_STEPS" --batch 2 --crop 320x192 --lr 3e-4 \
+    --object-weight 4 --semantic-weight 0.5 --checkpoint-every 50 --resume
+
 rm -rf models/embedded
-cp -r "$WORK/unet2/model" models/embedded
+cp -r "$WORK/unet3/model" models/embedded
 echo "models/embedded updated; rebuild (cargo build --release -p didsee-service) to embed it, then:"
 echo "  $didsee eval --dataset synthetic --root $WORK/heldout --backend didsee,fill --out $WORK/eval"
