@@ -59,20 +59,20 @@ reached "$WORK/vae3" 1120 || $didsee train-vae --data "$WORK/train" --out "$WORK
     --steps 1120 --batch 2 --crop 320x192 --lr 5e-4 --output-weight 4 --checkpoint-every 40 \
     --resume
 
-# 5. UNet, stage 3: the stage-2 UNet with the stage-3 autoencoder, object pixels weighted 4x;
-#    600 steps with the paper's semantic weight 0.1, then UNET3_STEPS in all at 0.5.
+# 5. UNet, stage 3: the stage-2 UNet with the stage-3 autoencoder, object pixels weighted 4x,
+#    lr 3e-4: 600 steps at the paper's semantic weight 0.1 and 100 at 0.5 (the class map
+#    stayed collapsed, and depth got worse), then lr 1.5e-4 at 0.1 up to UNET3_STEPS.
 if [ ! -d "$WORK/init3" ]; then
   mkdir -p "$WORK/init3"
   cp -r "$WORK/unet2/model/." "$WORK/init3/"
   rm -rf "$WORK/init3/vae"
   cp -r "$WORK/vae3/model/vae" "$WORK/init3/vae"
 fi
-reached "$WORK/unet3" 600 || $didsee train --data "$WORK/train" \
-    --init "$WORK/init3" --out "$WORK/unet3" --steps 600 --batch 2 --crop 320x192 --lr 3e-4 \
-    --object-weight 4 --checkpoint-every 50 $(resume "$WORK/unet3")
-reached "$WORK/unet3" "$UNET3_STEPS" || $didsee train --data "$WORK/train" --init "$WORK/init3" \
-    --out "$WORK/unet3" --steps "$UNET3_STEPS" --batch 2 --crop 320x192 --lr 3e-4 \
-    --object-weight 4 --semantic-weight 0.5 --checkpoint-every 50 --resume
+unet3() { $didsee train --data "$WORK/train" --init "$WORK/init3" --out "$WORK/unet3" \
+    --batch 2 --crop 320x192 --object-weight 4 --checkpoint-every 50 "$@"; }
+reached "$WORK/unet3" 600 || unet3 --steps 600 --lr 3e-4 $(resume "$WORK/unet3")
+reached "$WORK/unet3" 700 || unet3 --steps 700 --lr 3e-4 --semantic-weight 0.5 --resume
+reached "$WORK/unet3" "$UNET3_STEPS" || unet3 --steps "$UNET3_STEPS" --lr 1.5e-4 --resume
 
 rm -rf models/embedded
 cp -r "$WORK/unet3/model" models/embedded

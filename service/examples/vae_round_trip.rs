@@ -45,7 +45,9 @@ fn main() -> Result<()> {
         bail!("usage: vae_round_trip DATA [N] [MODEL_DIR]");
     };
     let limit: usize = match args.get(1) {
-        Some(n) => n.parse().with_context(|| format!("N {n:?}: a frame count"))?,
+        Some(n) => n
+            .parse()
+            .with_context(|| format!("N {n:?}: a frame count"))?,
         None => 40,
     };
     let dev = Device::Cpu;
@@ -63,7 +65,13 @@ fn main() -> Result<()> {
         let plane: Vec<f32> = s
             .gt_depth_m
             .iter()
-            .map(|&d| if valid(d) { 2.0 * (d - lo) / (hi - lo) - 1.0 } else { 0.0 })
+            .map(|&d| {
+                if valid(d) {
+                    2.0 * (d - lo) / (hi - lo) - 1.0
+                } else {
+                    0.0
+                }
+            })
             .collect();
         let image = Tensor::from_vec(plane.repeat(3), (1, 3, s.height, s.width), &dev)?;
         let decoded = model.decode(&model.encode(&image)?)?.mean_keepdim(1)?;

@@ -135,13 +135,16 @@ fn synth_train_vae_init_train_and_resume_make_a_servable_model() {
     let again = train("3", false);
     assert!(!again.status.success());
     assert!(String::from_utf8_lossy(&again.stderr).contains("--resume"));
-    let o = train("3", true);
+    // Resumed past two more checkpoints, so pruning deletes the one it started from (the
+    // later checkpoints must still get their VAE and configs).
+    let o = train("7", true);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stdout).contains("resuming at step 2"));
+    assert!(!run.join("checkpoint-0000002").exists());
 
     let log = log_lines(&run);
     let steps: Vec<u64> = log.iter().map(|e| e["step"].as_u64().unwrap()).collect();
-    assert_eq!(steps, vec![1, 2, 3]);
+    assert_eq!(steps, (1..=7).collect::<Vec<u64>>());
     for e in &log {
         for key in [
             "loss",
@@ -156,7 +159,7 @@ fn synth_train_vae_init_train_and_resume_make_a_servable_model() {
     }
     let latest: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("latest.json")).unwrap()).unwrap();
-    assert_eq!(latest["step"], 3);
+    assert_eq!(latest["step"], 7);
     let ckpt = run.join(latest["checkpoint"].as_str().unwrap());
     for f in [
         "optimizer.safetensors",

@@ -117,7 +117,10 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let mut log = TrainLog::open(&c.out)?;
     let pb = progress(c.steps, state.step, "train", "steps");
     let metres_per_unit = f64::from(hi - lo) / 2.0;
-    let init_dir = source_dir.clone();
+    // Where the checkpoint's untrained parts (VAE, scheduler, configs) are copied from: the
+    // start folder, then each checkpoint written, since pruning may delete the checkpoint a
+    // resumed run started from.
+    let mut parts_dir = source_dir.clone();
     while state.step < c.steps {
         let t = Instant::now();
         let mut rng = step_rng(state.seed, state.step);
@@ -155,21 +158,20 @@ pub fn run(a: TrainArgs) -> Result<()> {
         if state.step % c.checkpoint_every == 0 || state.step == c.steps {
             let unet = &trainer;
             let optimiser = &opt;
-            save_checkpoint(&c.out, &state, |dir| {
+            let from = &parts_dir;
+            let written = save_checkpoint(&c.out, &state, |dir| {
                 copy_model_folder(
-                    &init_dir,
+                    from,
                     dir,
                     &["unet", "trainer_state.json", "optimizer.safetensors"],
                 )?;
                 std::fs::create_dir_all(dir.join("unet"))?;
-                std::fs::copy(
-                    init_dir.join("unet/config.json"),
-                    dir.join("unet/config.json"),
-                )?;
+                std::fs::copy(from.join("unet/config.json"), dir.join("unet/config.json"))?;
                 unet.save_unet(&dir.join("unet/diffusion_pytorch_model.safetensors"))?;
                 optimiser.save(&dir.join("optimizer.safetensors"))?;
                 Ok(())
             })?;
+            parts_dir = written;
         }
     }
     pb.finish();
