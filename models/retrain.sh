@@ -1,8 +1,13 @@
 #!/usr/bin/env bash
 # Retrains the embedded default model (models/embedded/) from nothing with the exact recipe
-# models/README.md records: synthetic data, the small autoencoder (small crops, then whole
-# frames), a fresh UNet (small crops), then the UNet again on whole frames with the final
-# autoencoder. Every stage checkpoints; rerunning the script after an interruption resumes.
+# models/README.md records:
+#   A. the small autoencoder with mid-block attention: 64x64 crops, then whole frames;
+#   B. a fresh UNet on 128x128 crops (with A's small-crop weights), then whole frames (A final);
+#   C. the autoencoder without its mid-block attention (from A), crops then whole frames;
+#   D. B's UNet with C's autoencoder on whole frames, object pixels weighted 4x.
+# Every stage checkpoints; rerunning the script after an interruption resumes. The last call
+# of each stage always runs (with --resume): when its steps are done it only rewrites the
+# stage's model/ folder, which an interruption may have left half-written.
 #
 #   bash models/retrain.sh                 # work folder: target/retrain
 #   WORK=/big/disk bash models/retrain.sh
@@ -10,69 +15,72 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${WORK:-target/retrain}
 UNET3_STEPS=${UNET3_STEPS:-1600}
+if [ "$UNET3_STEPS" -le 700 ]; then
+  echo "UNET3_STEPS=$UNET3_STEPS: must be more than 700 (stage D's first two parts)" >&2
+  exit 1
+fi
 cargo build --release -p didsee-service
 didsee=target/release/didsee
 resume() { [ -f "$1/latest.json" ] && echo --resume || true; }
-at_step() { [ -f "$1/latest.json" ] && grep -q "\"step\":$2}" "$1/latest.json"; }
 step_of() { if [ -f "$1/latest.json" ]; then grep -o '"step":[0-9]*' "$1/latest.json" | cut -d: -f2; else echo 0; fi; }
 reached() { [ "$(step_of "$1")" -ge "$2" ]; }
+# copy_once FROM TO: a copy that appears complete or not at all.
+copy_once() { [ -d "$2" ] || { rm -rf "$2.partial"; cp -r "$1" "$2.partial"; mv "$2.partial" "$2"; }; }
+# model_with_vae UNET_MODEL VAE_MODEL TO: UNET_MODEL's folder with VAE_MODEL's vae/.
+model_with_vae() {
+  [ -d "$3" ] && return 0
+  rm -rf "$3.partial"
+  cp -r "$1" "$3.partial"
+  rm -rf "$3.partial/vae"
+  cp -r "$2/vae" "$3.partial/vae"
+  mv "$3.partial" "$3"
+}
 
 [ -f "$WORK/train/dataset.json" ] || $didsee synth --out "$WORK/train" --count 2000 --seed 1
 [ -f "$WORK/heldout/dataset.json" ] || $didsee synth --out "$WORK/heldout" --count 200 --seed 2
 
-# 1. Autoencoder: 900 steps on 64x64 crops, then 120 on 320x192 (its mid-block attention
+# A. Autoencoder: 900 steps on 64x64 crops, then 120 on 320x192 (its mid-block attention
 #    must see whole-frame token counts, or it degrades at 320x240).
-at_step "$WORK/vae" 900 || at_step "$WORK/vae" 1020 || $didsee train-vae --data "$WORK/train" \
+[ -d "$WORK/vae-stage1" ] || $didsee train-vae --data "$WORK/train" \
     --out "$WORK/vae" --steps 900 --batch 8 --crop 64x64 --lr 2e-3 --checkpoint-every 50 \
     $(resume "$WORK/vae")
-[ -d "$WORK/vae-stage1" ] || cp -r "$WORK/vae/model" "$WORK/vae-stage1"
-at_step "$WORK/vae" 1020 || $didsee train-vae --data "$WORK/train" --out "$WORK/vae" \
+copy_once "$WORK/vae/model" "$WORK/vae-stage1"
+$didsee train-vae --data "$WORK/train" --out "$WORK/vae" \
     --steps 1020 --batch 2 --crop 320x192 --lr 1e-3 --checkpoint-every 40 --resume
 
-# 2. UNet, stage 1: 500 steps on 128x128 crops with the stage-1 autoencoder.
+# B. UNet: 500 steps on 128x128 crops with A's small-crop autoencoder, then its weights with
+#    A's final autoencoder, 700 steps on 320x192 crops.
 [ -d "$WORK/init" ] || $didsee init-small --vae "$WORK/vae-stage1" --out "$WORK/init" --seed 0
-at_step "$WORK/unet" 500 || $didsee train --data "$WORK/train" --init "$WORK/init" \
+$didsee train --data "$WORK/train" --init "$WORK/init" \
     --out "$WORK/unet" --steps 500 --batch 4 --crop 128x128 --lr 5e-4 --checkpoint-every 100 \
     $(resume "$WORK/unet")
-
-# 3. UNet, stage 2: its weights with the final autoencoder, 700 steps on 320x192 crops.
-if [ ! -d "$WORK/init2" ]; then
-  mkdir -p "$WORK/init2"
-  cp -r "$WORK/unet/model/." "$WORK/init2/"
-  rm -rf "$WORK/init2/vae"
-  cp -r "$WORK/vae/model/vae" "$WORK/init2/vae"
-fi
-[ -d "$WORK/unet2/model" ] || $didsee train --data "$WORK/train" --init "$WORK/init2" \
+model_with_vae "$WORK/unet/model" "$WORK/vae/model" "$WORK/init2"
+$didsee train --data "$WORK/train" --init "$WORK/init2" \
     --out "$WORK/unet2" --steps 700 --batch 2 --crop 320x192 --lr 3e-4 --checkpoint-every 50 \
     $(resume "$WORK/unet2")
 
-# 4. Autoencoder, stage 3: the stage-2 weights without the mid-block attention (fully
-#    convolutional, and 45 ms faster), 400 steps on 128x128 crops, 600 more with the decoder's
-#    inference outputs (GT depth, palette) weighted 4x, then 120 on 320x192.
+# C. Autoencoder without the mid-block attention, from A's final weights (measured 63 ms less
+#    per 320x240 request): 400 steps on 128x128 crops, 600 more with the images the decoder
+#    produces at inference (GT depth, palette) weighted 4x, then 120 on 320x192.
 reached "$WORK/vae3" 400 || $didsee train-vae --data "$WORK/train" --init "$WORK/vae/model" \
     --config models/vae-no-attention.json --out "$WORK/vae3" --steps 400 --batch 2 \
     --crop 128x128 --lr 1e-3 --checkpoint-every 50 $(resume "$WORK/vae3")
 reached "$WORK/vae3" 1000 || $didsee train-vae \
     --data "$WORK/train" --out "$WORK/vae3" --steps 1000 --batch 2 --crop 128x128 --lr 1e-3 \
     --output-weight 4 --checkpoint-every 50 --resume
-reached "$WORK/vae3" 1120 || $didsee train-vae --data "$WORK/train" --out "$WORK/vae3" \
+$didsee train-vae --data "$WORK/train" --out "$WORK/vae3" \
     --steps 1120 --batch 2 --crop 320x192 --lr 5e-4 --output-weight 4 --checkpoint-every 40 \
     --resume
 
-# 5. UNet, stage 3: the stage-2 UNet with the stage-3 autoencoder, object pixels weighted 4x,
-#    lr 3e-4: 600 steps at the paper's semantic weight 0.1 and 100 at 0.5 (the class map
-#    stayed collapsed, and depth got worse), then lr 1.5e-4 at 0.1 up to UNET3_STEPS.
-if [ ! -d "$WORK/init3" ]; then
-  mkdir -p "$WORK/init3"
-  cp -r "$WORK/unet2/model/." "$WORK/init3/"
-  rm -rf "$WORK/init3/vae"
-  cp -r "$WORK/vae3/model/vae" "$WORK/init3/vae"
-fi
+# D. B's final UNet with C's autoencoder on 320x192 crops, object pixels weighted 4x, lr 3e-4:
+#    600 steps at the paper's semantic weight 0.1, then 100 at 0.5 (tried because the class
+#    map stayed collapsed; depth got worse), then back to 0.1 at lr 1.5e-4 up to UNET3_STEPS.
+model_with_vae "$WORK/unet2/model" "$WORK/vae3/model" "$WORK/init3"
 unet3() { $didsee train --data "$WORK/train" --init "$WORK/init3" --out "$WORK/unet3" \
     --batch 2 --crop 320x192 --object-weight 4 --checkpoint-every 50 "$@"; }
 reached "$WORK/unet3" 600 || unet3 --steps 600 --lr 3e-4 $(resume "$WORK/unet3")
 reached "$WORK/unet3" 700 || unet3 --steps 700 --lr 3e-4 --semantic-weight 0.5 --resume
-reached "$WORK/unet3" "$UNET3_STEPS" || unet3 --steps "$UNET3_STEPS" --lr 1.5e-4 --resume
+unet3 --steps "$UNET3_STEPS" --lr 1.5e-4 --resume
 
 rm -rf models/embedded
 cp -r "$WORK/unet3/model" models/embedded

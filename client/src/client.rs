@@ -399,7 +399,7 @@ impl Pending<'_> {
 
     pub fn wait_for(self, timeout: Duration) -> Result<Answer, ClientError> {
         let deadline = self.sent_at + timeout;
-        let spin_until = Instant::now() + self.client.options.spin.min(timeout);
+        let spin_until = (Instant::now() + self.client.options.spin).min(deadline);
         while Instant::now() < spin_until {
             if let Some(answer) = self.try_receive()? {
                 return Ok(answer);

@@ -145,7 +145,6 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
     out
 }
 
-/// Mean and 1/sqrt(variance + eps) of one (sample, group) block, with f64 sums.
 /// im2col of a square-kernel convolution: `[Cin * k * k, B * Ho * Wo]` (row `(ci, ky, kx)`,
 /// column `(b, oy, ox)`), so the convolution is one gemm `[Cout, Cin*k*k] x cols`. Each row
 /// is built from whole row copies of zero-padded planes (candle's im2col moves one element
@@ -187,8 +186,8 @@ pub fn im2col(x: &[f32], s: ConvShape) -> Vec<f32> {
     cols
 }
 
-/// diffusers' GEGLU over rows of `2 * half` values: `row[..half] * gelu(row[half..])`, the
-/// exact (erf) GELU.
+/// diffusers' GEGLU over rows of `2 * half` values (`half` >= 1, `h.len()` a multiple of
+/// `2 * half`): `row[..half] * gelu(row[half..])`, the exact (erf) GELU.
 pub fn geglu(h: &[f32], half: usize) -> Vec<f32> {
     let mut out = vec![0f32; h.len() / 2];
     out.par_chunks_mut(half.max(1) * 64)
@@ -216,6 +215,7 @@ fn erf(x: f32) -> f32 {
     y.copysign(x)
 }
 
+/// Mean and 1/sqrt(variance + eps) of one (sample, group) block, with f64 sums.
 fn group_stats(xs: &[f32], eps: f64) -> (f64, f64) {
     let (mut sum, mut sq) = (0f64, 0f64);
     for &v in xs {

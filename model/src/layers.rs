@@ -5,7 +5,8 @@
 //!   direct kernels ([`crate::kernels`]) as candle custom ops with hand-written backward
 //!   passes (tested against candle's own): candle's im2col convolution and its composed
 //!   GroupNorm backward (strided reductions) were the slowest parts of both inference and
-//!   training here. Wider convolutions use candle's.
+//!   training here. Other convolutions with k > 1 run, in inference, this project's im2col and
+//!   one candle matmul; in training, candle's convolution.
 //! - LayerNorm and softmax: candle's fused kernels when no tensor in the op tracks a gradient;
 //!   differentiable formulations when one does, because the fused ones record NO backward and a
 //!   model using them trains silently wrong (`../shared/notes/candle.md`).
@@ -51,8 +52,9 @@ impl Conv2d {
             .all(|t| matches!(t.device(), Device::Cpu) && t.dtype() == DType::F32);
         let training = x.track_op() || self.weight.track_op();
         // Measured on 2 cores: in inference the direct kernel wins on long rows with few input
-        // channels (full-resolution VAE layers, 2-3x) and im2col + gemm elsewhere (this
-        // project's im2col: candle's took the small UNet from 120 to 185-220 ms); candle's
+        // channels (full-resolution VAE layers, 2-3x) and im2col + gemm elsewhere (with
+        // candle's im2col the small UNet took 185-220 ms, with this one 120 ms, both while a
+        // training job shared the cores); candle's
         // convolution backward (conv_transpose + a vec_dot convolution) is slower than the
         // direct gradients at every size up to 32 input channels.
         let taps = cin * kh * kw;
@@ -85,7 +87,16 @@ impl Conv2d {
                 },
             )?);
         }
-        if cpu_f32 && !training && kh == kw && kh > 1 && c.groups == 1 && c.dilation == 1 {
+        if cpu_f32
+            && !training
+            && kh == kw
+            && kh > 1
+            && xc == cin
+            && c.groups == 1
+            && c.dilation == 1
+            && h + 2 * c.padding >= kh
+            && w + 2 * c.padding >= kw
+        {
             return self.forward_im2col(x);
         }
         let y = x.conv2d(&self.weight, c.padding, c.stride, c.dilation, c.groups)?;
@@ -430,7 +441,14 @@ pub fn layer_norm(dim: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
 /// Fused into one pass when no gradient is recorded: candle's version runs libm's erf per
 /// element over a strided half and then a second pass, about 13% of the small UNet's time.
 pub fn geglu(h: &Tensor) -> Result<Tensor> {
-    let half = h.dim(D::Minus1)? / 2;
+    let last = h.dim(D::Minus1)?;
+    if last < 2 || last % 2 != 0 {
+        return Err(crate::ModelError::Invalid(format!(
+            "geglu over {:?}: the last dimension must be even and at least 2",
+            h.dims()
+        )));
+    }
+    let half = last / 2;
     let cpu_f32 = matches!(h.device(), Device::Cpu) && h.dtype() == DType::F32;
     if !cpu_f32 || h.track_op() {
         let (hidden, gate) = (

@@ -14,8 +14,9 @@ const VAE_EPS: f64 = 1e-6;
 
 struct VaeMid {
     resnet_in: ResnetBlock2D,
-    /// `None` when the config sets `mid_block_add_attention: false`: the autoencoder is then
-    /// fully convolutional, so what it learns on small crops holds at any image size.
+    /// `None` when the config sets `mid_block_add_attention: false`: no attention over the
+    /// whole image then, whose token count differs between training crops and inference
+    /// frames (GroupNorm's statistics still span the image).
     attention: Option<SpatialSelfAttention>,
     resnet_out: ResnetBlock2D,
 }
@@ -24,14 +25,15 @@ impl VaeMid {
     fn new(vb: VarBuilder, c: usize, groups: usize, attention: bool) -> Result<Self> {
         Ok(Self {
             resnet_in: ResnetBlock2D::new(vb.pp("resnets.0"), c, c, None, groups, VAE_EPS)?,
-            attention: match attention {
-                true => Some(SpatialSelfAttention::new(
+            attention: if attention {
+                Some(SpatialSelfAttention::new(
                     vb.pp("attentions.0"),
                     c,
                     groups,
                     VAE_EPS,
-                )?),
-                false => None,
+                )?)
+            } else {
+                None
             },
             resnet_out: ResnetBlock2D::new(vb.pp("resnets.1"), c, c, None, groups, VAE_EPS)?,
         })

@@ -199,7 +199,7 @@ class Client:
     def _wait(self, pending, request_id: int, t0: float):
         deadline = t0 + self.timeout
         listener = self._conn["listener"]
-        spin_until = time.perf_counter() + min(self.spin, self.timeout)
+        spin_until = min(time.perf_counter() + self.spin, deadline)
         while time.perf_counter() < spin_until:
             response = self._receive(pending, request_id)
             if response is not None:

@@ -26,7 +26,7 @@ pub struct DepthBatch {
     pub depth_valid: Tensor,
     /// Class map as palette colours in [-1, 1], 3 channels.
     pub semantic_gt: Tensor,
-    /// Per-pixel loss weight of the semantic term, 0 where the class is unknown; 1 channel.
+    /// Per-pixel loss weight of the semantic term (1 in the paper's recipe); 1 channel.
     pub semantic_valid: Tensor,
 }
 

@@ -66,6 +66,16 @@ impl VaeTrainer {
                 path: src.label(&file),
                 message: format!("missing tensor `{name}`"),
             })?;
+            if w.shape() != var.shape() {
+                return Err(ModelError::File {
+                    path: src.label(&file),
+                    message: format!(
+                        "tensor `{name}`: shape {:?}, but the config wants {:?}",
+                        w.dims(),
+                        var.dims()
+                    ),
+                });
+            }
             var.set(w)?;
         }
         drop(data);

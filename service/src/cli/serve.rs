@@ -58,7 +58,7 @@ pub struct ServeArgs {
     #[arg(long, default_value_t = 4)]
     max_batch: usize,
     /// After each request, poll this many microseconds for the next before sleeping (a
-    /// client in a loop is then served without a wake-up; 0 = always sleep).
+    /// client in a loop is then served without a wake-up; 0 = always sleep). 0..=100000.
     #[arg(long, default_value_t = 500)]
     spin_us: u64,
 }

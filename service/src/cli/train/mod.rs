@@ -75,6 +75,14 @@ pub(crate) fn parse_crop(s: &str) -> Result<(usize, usize)> {
     Ok((w, h))
 }
 
+/// A loss weight on the command line: finite and greater than 0.
+pub(crate) fn positive_weight(s: &str) -> std::result::Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(w) if w.is_finite() && w > 0.0 => Ok(w),
+        _ => Err(format!("{s:?}: must be a finite number greater than 0")),
+    }
+}
+
 /// `MIN,MAX` metres with 0 <= MIN < MAX.
 pub(crate) fn parse_range(s: &str) -> Result<didsee_proto::DepthRange> {
     let v: Vec<f32> = s

@@ -20,7 +20,7 @@ use super::run::{
     copy_model_folder, latest, progress, resume_point, save_checkpoint, step_rng, TrainLog,
     TrainerState,
 };
-use super::{parse_crop, Common};
+use super::{parse_crop, positive_weight, Common};
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
@@ -45,13 +45,6 @@ pub struct TrainArgs {
 impl TrainArgs {
     pub(super) fn common(&self) -> &Common {
         &self.common
-    }
-}
-
-fn positive_weight(s: &str) -> std::result::Result<f32, String> {
-    match s.parse::<f32>() {
-        Ok(w) if w.is_finite() && w > 0.0 => Ok(w),
-        _ => Err(format!("{s:?}: a finite number greater than 0")),
     }
 }
 

@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
 use clap::Args;
 use didsee_model::folder::ModelSource;
@@ -17,11 +17,12 @@ use didsee_service::train::{check_crop, TrainingSet};
 use serde_json::json;
 
 use super::run::{progress, resume_point, save_checkpoint, step_rng, TrainLog, TrainerState};
-use super::{parse_crop, parse_range, Common};
+use super::{parse_crop, parse_range, positive_weight, Common};
 
 #[derive(Args, Debug)]
 pub struct TrainVaeArgs {
     /// VAE config.json to train (default: the embedded model's small config, or --init's).
+    /// Ignored with --resume: a run keeps its config.
     #[arg(long)]
     config: Option<PathBuf>,
     /// Start from the `vae/` weights of this model folder instead of fresh ones. With
@@ -40,7 +41,7 @@ pub struct TrainVaeArgs {
     /// Reconstruction weight of the images the decoder produces at inference (ground-truth
     /// depth, palette) against those that are only ever encoded (RGB, input depth), which
     /// weigh 1.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, value_parser = positive_weight)]
     output_weight: f32,
     #[command(flatten)]
     common: Common,
@@ -115,12 +116,6 @@ pub fn run(a: TrainVaeArgs) -> Result<()> {
         c.batch,
         c.steps
     );
-    if !(a.output_weight.is_finite() && a.output_weight > 0.0) {
-        bail!(
-            "--output-weight {}: a finite number greater than 0",
-            a.output_weight
-        );
-    }
     // vae_images stacks [rgb; gt depth; input depth; palette], `batch` images each.
     let weights = Tensor::from_vec(
         [1.0, a.output_weight, 1.0, a.output_weight]
