@@ -439,7 +439,7 @@ pub fn layer_norm(dim: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
 
 /// diffusers' GEGLU on the last dimension (2n wide): `h[..., :n] * gelu_erf(h[..., n:])`.
 /// Fused into one pass when no gradient is recorded: candle's version runs libm's erf per
-/// element over a strided half and then a second pass, about 13% of the small UNet's time.
+/// element over a strided half, then multiplies in a second pass.
 pub fn geglu(h: &Tensor) -> Result<Tensor> {
     let last = h.dim(D::Minus1)?;
     if last < 2 || last % 2 != 0 {
