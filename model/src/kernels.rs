@@ -35,6 +35,24 @@ const X_BLOCK: usize = 8;
 /// Output rows per parallel task.
 const ROW_BLOCK: usize = 8;
 
+/// Every [H, W] plane of `x` ([B, Cin, H, W]) inside a zero border of `s.padding` rows top
+/// and bottom and `s.padding` columns left, widened with zeros to `wp` columns, so the kernels'
+/// inner loops read without bounds branches.
+fn zero_padded(x: &[f32], s: ConvShape, wp: usize) -> Vec<f32> {
+    let hp = s.height + 2 * s.padding;
+    let mut xp = vec![0f32; s.batch * s.cin * hp * wp];
+    for (src, dst) in x
+        .chunks_exact(s.height * s.width)
+        .zip(xp.chunks_exact_mut(hp * wp))
+    {
+        for (y, row) in src.chunks_exact(s.width).enumerate() {
+            let d = (y + s.padding) * wp + s.padding;
+            dst[d..d + s.width].copy_from_slice(row);
+        }
+    }
+    xp
+}
+
 /// Direct convolution. `x` is [B, Cin, H, W], `weight` [Cout, Cin, k, k], output
 /// [B, Cout, Ho, Wo].
 ///
@@ -49,16 +67,7 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
     // Wide enough that a full tile past the last column still reads inside the buffer.
     let wo_tiles = wo.div_ceil(X_BLOCK) * X_BLOCK;
     let wp = (s.width + 2 * s.padding).max((wo_tiles - 1) * st + k);
-    let mut xp = vec![0f32; s.batch * s.cin * hp * wp];
-    for (src, dst) in x
-        .chunks_exact(s.height * s.width)
-        .zip(xp.chunks_exact_mut(hp * wp))
-    {
-        for (y, row) in src.chunks_exact(s.width).enumerate() {
-            let d = (y + s.padding) * wp + s.padding;
-            dst[d..d + s.width].copy_from_slice(row);
-        }
-    }
+    let xp = zero_padded(x, s, wp);
     // Weights as [co_block][ci][ky][kx][CO_BLOCK], zero for channels past Cout.
     let blocks = s.cout.div_ceil(CO_BLOCK);
     let kk = k * k;
@@ -148,21 +157,12 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
 /// im2col of a square-kernel convolution: `[Cin * k * k, B * Ho * Wo]` (row `(ci, ky, kx)`,
 /// column `(b, oy, ox)`), so the convolution is one gemm `[Cout, Cin*k*k] x cols`. Each row
 /// is built from whole row copies of zero-padded planes (candle's im2col moves one element
-/// at a time with bounds checks, a third of the small UNet's convolution time).
+/// at a time with bounds checks: about 17% of a 320x240 request in `perf`).
 pub fn im2col(x: &[f32], s: ConvShape) -> Vec<f32> {
     let (ho, wo) = s.out_size();
     let (k, st, p) = (s.kernel, s.stride, s.padding);
     let (hp, wp) = (s.height + 2 * p, s.width + 2 * p);
-    let mut xp = vec![0f32; s.batch * s.cin * hp * wp];
-    for (src, dst) in x
-        .chunks_exact(s.height * s.width)
-        .zip(xp.chunks_exact_mut(hp * wp))
-    {
-        for (y, row) in src.chunks_exact(s.width).enumerate() {
-            let d = (y + p) * wp + p;
-            dst[d..d + s.width].copy_from_slice(row);
-        }
-    }
+    let xp = zero_padded(x, s, wp);
     let n = ho * wo;
     let mut cols = vec![0f32; s.cin * k * k * s.batch * n];
     cols.par_chunks_mut(s.batch * n)

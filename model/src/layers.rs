@@ -504,19 +504,18 @@ mod tests {
             .unwrap()
     }
 
-    #[test]
-    fn direct_convolution_matches_candle_for_every_stride_padding_and_kernel() {
+    /// Our `Conv2d::forward` (bias included) against candle's convolution plus a bias add, for
+    /// `cin -> cout` channels and each (kernel, stride, padding, height, width).
+    fn assert_conv_matches_candle(
+        cin: usize,
+        cout: usize,
+        cases: &[(usize, usize, usize, usize, usize)],
+    ) {
         let dev = Device::Cpu;
-        for (k, stride, padding, h, w) in [
-            (3, 1, 1, 9, 113),
-            (3, 2, 0, 10, 120),
-            (3, 2, 1, 9, 97),
-            (1, 1, 0, 5, 100),
-            (3, 1, 1, 1, 1),
-        ] {
-            let x = Tensor::randn(0f32, 1., (2, 5, h, w), &dev).unwrap();
-            let wt = Tensor::randn(0f32, 1., (4, 5, k, k), &dev).unwrap();
-            let b = Tensor::randn(0f32, 1., 4, &dev).unwrap();
+        for &(k, stride, padding, h, w) in cases {
+            let x = Tensor::randn(0f32, 1., (2, cin, h, w), &dev).unwrap();
+            let wt = Tensor::randn(0f32, 1., (cout, cin, k, k), &dev).unwrap();
+            let b = Tensor::randn(0f32, 1., cout, &dev).unwrap();
             let cfg = Conv2dConfig {
                 padding,
                 stride,
@@ -528,7 +527,7 @@ mod tests {
             let want = x
                 .conv2d(&wt, padding, stride, 1, 1)
                 .unwrap()
-                .broadcast_add(&b.reshape((1, 4, 1, 1)).unwrap())
+                .broadcast_add(&b.reshape((1, cout, 1, 1)).unwrap())
                 .unwrap();
             assert_eq!(ours.dims(), want.dims(), "k{k} s{stride} p{padding}");
             let e = max_abs(&ours, &want);
@@ -536,31 +535,29 @@ mod tests {
         }
     }
 
+    #[test]
+    fn direct_convolution_matches_candle_for_every_stride_padding_and_kernel() {
+        assert_conv_matches_candle(
+            5,
+            4,
+            &[
+                (3, 1, 1, 9, 113),
+                (3, 2, 0, 10, 120),
+                (3, 2, 1, 9, 97),
+                (1, 1, 0, 5, 100),
+                (3, 1, 1, 1, 1),
+            ],
+        );
+    }
+
     /// Wide inputs (more taps than the direct kernel takes) go through im2col + gemm.
     #[test]
     fn im2col_convolution_matches_candle() {
-        let dev = Device::Cpu;
-        for (k, stride, padding, h, w) in [(3, 1, 1, 10, 8), (3, 2, 1, 8, 10), (3, 2, 0, 9, 7)] {
-            let x = Tensor::randn(0f32, 1., (2, 20, h, w), &dev).unwrap();
-            let wt = Tensor::randn(0f32, 1., (6, 20, k, k), &dev).unwrap();
-            let b = Tensor::randn(0f32, 1., 6, &dev).unwrap();
-            let cfg = Conv2dConfig {
-                padding,
-                stride,
-                ..Default::default()
-            };
-            let ours = Conv2d::new(wt.clone(), Some(b.clone()), cfg)
-                .forward(&x)
-                .unwrap();
-            let want = x
-                .conv2d(&wt, padding, stride, 1, 1)
-                .unwrap()
-                .broadcast_add(&b.reshape((1, 6, 1, 1)).unwrap())
-                .unwrap();
-            assert_eq!(ours.dims(), want.dims(), "k{k} s{stride} p{padding}");
-            let e = max_abs(&ours, &want);
-            assert!(e < 1e-4, "k{k} s{stride} p{padding}: {e}");
-        }
+        assert_conv_matches_candle(
+            20,
+            6,
+            &[(3, 1, 1, 10, 8), (3, 2, 1, 8, 10), (3, 2, 0, 9, 7)],
+        );
     }
 
     /// The direct op's gradients against candle's own convolution backward.

@@ -62,7 +62,7 @@ pub struct TransportArgs {
     requests: usize,
     /// The daemon's and the clients' poll window before they sleep, microseconds (`serve
     /// --spin-us`, `ClientOptions::spin`).
-    #[arg(long, default_value_t = 500)]
+    #[arg(long, default_value_t = 500, value_parser = clap::value_parser!(u64).range(0..=100_000))]
     spin_us: u64,
 }
 
@@ -436,9 +436,6 @@ fn transport(a: TransportArgs) -> Result<()> {
     };
     let max_clients = clients.iter().copied().max().unwrap_or(1);
     let service = format!("didsee/bench-{}", std::process::id());
-    if a.spin_us > 100_000 {
-        bail!("--spin-us {}: must be in 0..=100000", a.spin_us);
-    }
     let _daemon = start_daemon(&service, max_clients, a.spin_us)?;
     let dir = std::env::temp_dir().join(format!("didsee-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;

@@ -58,8 +58,8 @@ pub struct ServeArgs {
     #[arg(long, default_value_t = 4)]
     max_batch: usize,
     /// After each request, poll this many microseconds for the next before sleeping (a
-    /// client in a loop is then served without a wake-up; 0 = always sleep). 0..=100000.
-    #[arg(long, default_value_t = 500)]
+    /// client in a loop is then served without a wake-up; 0 = always sleep).
+    #[arg(long, default_value_t = 500, value_parser = clap::value_parser!(u64).range(0..=100_000))]
     spin_us: u64,
 }
 
@@ -72,9 +72,6 @@ pub fn run(a: ServeArgs) -> Result<()> {
     }
     if a.max_batch == 0 || a.max_batch > 64 {
         return Err(anyhow!("--max-batch {}: must be in 1..=64", a.max_batch));
-    }
-    if a.spin_us > 100_000 {
-        return Err(anyhow!("--spin-us {}: must be in 0..=100000", a.spin_us));
     }
     let backend = build(&a.backend.spec())?;
     let config = DaemonConfig {
