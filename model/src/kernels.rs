@@ -154,35 +154,41 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
     out
 }
 
-/// im2col of a square-kernel convolution: `[Cin * k * k, B * Ho * Wo]` (row `(ci, ky, kx)`,
-/// column `(b, oy, ox)`), so the convolution is one gemm `[Cout, Cin*k*k] x cols`. Each row
-/// is built from whole row copies of zero-padded planes (candle's im2col moves one element
-/// at a time with bounds checks: about 17% of a 320x240 request in `perf`).
-pub fn im2col(x: &[f32], s: ConvShape) -> Vec<f32> {
+/// im2col of a square-kernel convolution: `[B, Cin * k * k (+ 1), Ho * Wo]` (row `(ci, ky,
+/// kx)`, column `(oy, ox)`), so each sample's convolution is one gemm
+/// `[Cout, Cin*k*k (+1)] x cols[b]` that writes `[Cout, Ho*Wo]` in place: no transpose of the
+/// output afterwards. With `ones_row` a last row of ones lets the gemm add the bias (the
+/// weight's last column), which saves a broadcast add and its thread barrier per layer. Each
+/// row is built from whole row copies of zero-padded planes (candle's im2col moves one
+/// element at a time with bounds checks: about 17% of a 320x240 request in `perf`).
+pub fn im2col(x: &[f32], s: ConvShape, ones_row: bool) -> Vec<f32> {
     let (ho, wo) = s.out_size();
     let (k, st, p) = (s.kernel, s.stride, s.padding);
     let (hp, wp) = (s.height + 2 * p, s.width + 2 * p);
     let xp = zero_padded(x, s, wp);
     let n = ho * wo;
-    let mut cols = vec![0f32; s.cin * k * k * s.batch * n];
-    cols.par_chunks_mut(s.batch * n)
-        .enumerate()
-        .for_each(|(r, row)| {
-            let (ci, ky, kx) = (r / (k * k), (r / k) % k, r % k);
-            for (b, out) in row.chunks_exact_mut(n).enumerate() {
-                let plane = &xp[(b * s.cin + ci) * hp * wp..][..hp * wp];
-                for (oy, o) in out.chunks_exact_mut(wo).enumerate() {
-                    let line = &plane[(oy * st + ky) * wp + kx..];
-                    if st == 1 {
-                        o.copy_from_slice(&line[..wo]);
-                    } else {
-                        for (ox, v) in o.iter_mut().enumerate() {
-                            *v = line[ox * st];
-                        }
-                    }
+    let rows = s.cin * k * k;
+    let rows_out = rows + usize::from(ones_row);
+    let mut cols = vec![0f32; s.batch * rows_out * n];
+    cols.par_chunks_mut(n).enumerate().for_each(|(i, out)| {
+        let (b, r) = (i / rows_out, i % rows_out);
+        if r == rows {
+            out.fill(1.0);
+            return;
+        }
+        let (ci, ky, kx) = (r / (k * k), (r / k) % k, r % k);
+        let plane = &xp[(b * s.cin + ci) * hp * wp..][..hp * wp];
+        for (oy, o) in out.chunks_exact_mut(wo).enumerate() {
+            let line = &plane[(oy * st + ky) * wp + kx..];
+            if st == 1 {
+                o.copy_from_slice(&line[..wo]);
+            } else {
+                for (ox, v) in o.iter_mut().enumerate() {
+                    *v = line[ox * st];
                 }
             }
-        });
+        }
+    });
     cols
 }
 
@@ -211,8 +217,29 @@ fn erf(x: f32) -> f32 {
     let poly = ((((1.061_405_4 * t - 1.453_152_1) * t + 1.421_413_8) * t - 0.284_496_72) * t
         + 0.254_829_6)
         * t;
-    let y = 1.0 - poly * (-a * a).exp();
+    let y = 1.0 - poly * exp(-a * a);
     y.copysign(x)
+}
+
+/// e^x in f32 without a libm call, so loops over it vectorise: x = n ln2 + r with |r| <=
+/// ln2 / 2, e^r by its degree-6 Taylor polynomial (truncation below 1.2e-7 relative), 2^n
+/// built in the exponent bits. Within 2 ulp of libm's expf on [-87, 88]; the argument is
+/// clamped there (e^-87 is about 1.6e-38, the smallest normal range), NaN stays NaN.
+/// libm's expf was 7-10% of a 320x240 request in `perf` (SiLU after every GroupNorm, GELU).
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    p * scale
 }
 
 /// Mean and 1/sqrt(variance + eps) of one (sample, group) block, with f64 sums.
@@ -255,9 +282,17 @@ pub fn group_norm(
                 let a = (rstd * weight[ch] as f64) as f32;
                 let b = (bias[ch] as f64 - mean * rstd * weight[ch] as f64) as f32;
                 let range = c * spatial..(c + 1) * spatial;
-                for (y, &v) in o[range.clone()].iter_mut().zip(&xs[range]) {
-                    let t = a * v + b;
-                    *y = if silu { t / (1.0 + (-t).exp()) } else { t };
+                let pairs = o[range.clone()].iter_mut().zip(&xs[range]);
+                // Two loops, not a branch per element, so each one vectorises.
+                if silu {
+                    for (y, &v) in pairs {
+                        let t = a * v + b;
+                        *y = t / (1.0 + exp(-t));
+                    }
+                } else {
+                    for (y, &v) in pairs {
+                        *y = a * v + b;
+                    }
                 }
             }
         });
@@ -453,4 +488,23 @@ pub fn group_norm_backward(
         }
     }
     (gx, gw, gb)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_is_within_a_few_ulp_of_libm() {
+        let mut worst = 0f32;
+        for i in -870_000..=880_000 {
+            let x = i as f32 * 1e-4;
+            let (ours, want) = (exp(x), x.exp());
+            worst = worst.max(((ours - want) / want).abs());
+        }
+        assert!(worst < 4e-7, "worst relative error {worst}");
+        assert!(exp(-200.0) > 0.0 && exp(-200.0) < 1e-37);
+        assert!(exp(f32::NAN).is_nan());
+        assert!(exp(200.0).is_finite());
+    }
 }

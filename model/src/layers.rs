@@ -108,7 +108,7 @@ impl Conv2d {
 }
 
 impl Conv2d {
-    /// Inference: [`kernels::im2col`] and one gemm over the whole batch.
+    /// Inference: [`kernels::im2col`] and one gemm per sample, the bias folded into it.
     fn forward_im2col(&self, x: &Tensor) -> Result<Tensor> {
         let (cout, cin, k, _) = self.weight.dims4()?;
         let (b, _, h, w) = x.dims4()?;
@@ -123,19 +123,27 @@ impl Conv2d {
             padding: self.config.padding,
         };
         let (ho, wo) = shape.out_size();
+        let taps = cin * k * k;
+        let weight = self.weight.reshape((cout, taps))?;
+        let (weight, rows) = match &self.bias {
+            Some(bias) => (
+                Tensor::cat(&[&weight, &bias.reshape((cout, 1))?], 1)?,
+                taps + 1,
+            ),
+            None => (weight, taps),
+        };
         let cols = Tensor::from_vec(
-            kernels::im2col(&values(x)?, shape),
-            (cin * k * k, b * ho * wo),
+            kernels::im2col(&values(x)?, shape, self.bias.is_some()),
+            (b, rows, ho * wo),
             x.device(),
         )?;
-        let y = self.weight.reshape((cout, cin * k * k))?.matmul(&cols)?;
-        let y = match &self.bias {
-            Some(bias) => y.broadcast_add(&bias.reshape((cout, 1))?)?,
-            None => y,
-        };
-        Ok(y.reshape((cout, b, ho, wo))?
-            .transpose(0, 1)?
-            .contiguous()?)
+        // A broadcast (stride-0) batch of the weight: one gemm per sample, each writing its
+        // own [Cout, Ho*Wo] block, so the result is already [B, Cout, Ho, Wo].
+        let y = weight
+            .unsqueeze(0)?
+            .broadcast_as((b, cout, rows))?
+            .matmul(&cols)?;
+        Ok(y.reshape((b, cout, ho, wo))?)
     }
 }
 
@@ -521,17 +529,18 @@ mod tests {
                 stride,
                 ..Default::default()
             };
-            let ours = Conv2d::new(wt.clone(), Some(b.clone()), cfg)
-                .forward(&x)
-                .unwrap();
-            let want = x
-                .conv2d(&wt, padding, stride, 1, 1)
-                .unwrap()
+            let plain = x.conv2d(&wt, padding, stride, 1, 1).unwrap();
+            let biased = plain
                 .broadcast_add(&b.reshape((1, cout, 1, 1)).unwrap())
                 .unwrap();
-            assert_eq!(ours.dims(), want.dims(), "k{k} s{stride} p{padding}");
-            let e = max_abs(&ours, &want);
-            assert!(e < 1e-4, "k{k} s{stride} p{padding}: {e}");
+            for (bias, want) in [(Some(b.clone()), biased), (None, plain)] {
+                let with_bias = bias.is_some();
+                let ours = Conv2d::new(wt.clone(), bias, cfg).forward(&x).unwrap();
+                let case = format!("k{k} s{stride} p{padding} bias {with_bias}");
+                assert_eq!(ours.dims(), want.dims(), "{case}");
+                let e = max_abs(&ours, &want);
+                assert!(e < 1e-4, "{case}: {e}");
+            }
         }
     }
 

@@ -23,7 +23,13 @@ struct Frame {
     /// Ground truth normalised to [-1, 1]; NaN where invalid or outside the range.
     depth_gt: Vec<f32>,
     class: Vec<u8>,
+    /// Indices of the non-Lambertian (transparent, specular: class id >= 2) pixels.
+    non_lambertian: Vec<u32>,
 }
+
+/// The first class id that is non-Lambertian (transparent, then specular) in the palettes
+/// this project trains with: background 0, diffuse 1.
+const FIRST_NON_LAMBERTIAN_CLASS: u8 = 2;
 
 pub struct TrainingSet {
     frames: Vec<Frame>,
@@ -35,6 +41,10 @@ pub struct TrainingSet {
     /// percent of a tabletop frame, and with equal weights a small model learns the table and
     /// paints every object as background.
     pub object_weight: f32,
+    /// Probability that a crop is placed so it holds a transparent or specular pixel (drawn
+    /// uniformly from the frame's; frames without any fall back to a uniform crop). 0 is the
+    /// paper's uniform random crop; with small crops most would otherwise hold no such object.
+    pub object_crops: f32,
 }
 
 /// A crop size for the UNet: multiples of 64 px (candle's nearest-upsampling backward needs
@@ -113,7 +123,14 @@ impl TrainingSet {
                 })
                 .collect();
             let filled = model_input_depth(&raw, s.width, s.height, range);
+            let non_lambertian = class
+                .iter()
+                .enumerate()
+                .filter(|(_, &c)| c >= FIRST_NON_LAMBERTIAN_CLASS)
+                .map(|(i, _)| i as u32)
+                .collect();
             frames.push(Frame {
+                non_lambertian,
                 rgb: s.rgb,
                 depth_in: filled.iter().map(|&d| normalise(d, range)).collect(),
                 depth_gt: s
@@ -140,6 +157,7 @@ impl TrainingSet {
                 .map(|c| c.map(|v| v as f32 / 255.0 * 2.0 - 1.0))
                 .collect(),
             object_weight: 1.0,
+            object_crops: 0.0,
         })
     }
 
@@ -169,8 +187,7 @@ impl TrainingSet {
         let mut sem_weight = vec![1f32; n * px];
         for b in 0..n {
             let f = &self.frames[rng.int(0, self.frames.len() as u32 - 1) as usize];
-            let x0 = rng.int(0, (self.width - cw) as u32) as usize;
-            let y0 = rng.int(0, (self.height - ch) as u32) as usize;
+            let (x0, y0) = self.crop_origin(rng, f, crop);
             let flip = rng.chance(0.5);
             for y in 0..ch {
                 for x in 0..cw {
@@ -202,6 +219,34 @@ impl TrainingSet {
             semantic_gt: Tensor::from_vec(sem, (n, 3, ch, cw), device)?,
             semantic_valid: Tensor::from_vec(sem_weight, (n, 1, ch, cw), device)?,
         })
+    }
+
+    /// The top-left corner of a `crop` inside the frame: uniform, or with probability
+    /// `object_crops` uniform among the corners whose crop holds one random non-Lambertian
+    /// pixel of `f`.
+    fn crop_origin(&self, rng: &mut Rng, f: &Frame, (cw, ch): (usize, usize)) -> (usize, usize) {
+        let (free_x, free_y) = (self.width - cw, self.height - ch);
+        if self.object_crops > 0.0 && !f.non_lambertian.is_empty() && rng.chance(self.object_crops)
+        {
+            let i = rng.int(0, f.non_lambertian.len() as u32 - 1) as usize;
+            let p = f.non_lambertian[i] as usize;
+            let (px, py) = (p % self.width, p / self.width);
+            // Corners x0 with x0 <= px < x0 + cw that keep the crop inside the frame.
+            let span = |pos: usize, size: usize, free: usize| {
+                let lo = (pos + 1).saturating_sub(size);
+                let hi = pos.min(free);
+                (lo, hi)
+            };
+            let ((xl, xh), (yl, yh)) = (span(px, cw, free_x), span(py, ch, free_y));
+            return (
+                rng.int(xl as u32, xh as u32) as usize,
+                rng.int(yl as u32, yh as u32) as usize,
+            );
+        }
+        (
+            rng.int(0, free_x as u32) as usize,
+            rng.int(0, free_y as u32) as usize,
+        )
     }
 
     /// The autoencoder's diet: for `n` crops, their RGB, ground-truth depth (holes taken from
@@ -294,5 +339,49 @@ mod tests {
         let heavy = vae(&set);
         set.object_weight = 1.0;
         assert_eq!(heavy, vae(&set));
+    }
+
+    /// Transparent and specular pixels (palette green, yellow) in each crop of a batch.
+    fn non_lambertian_per_crop(set: &TrainingSet, seed: u64) -> Vec<usize> {
+        let mut rng = Rng::new(seed);
+        let b = set.batch(&mut rng, 16, (64, 64), &Device::Cpu).unwrap();
+        let sem = values(&b.semantic_gt);
+        let px = 64 * 64;
+        (0..16)
+            .map(|i| {
+                (0..px)
+                    // Green channel on: transparent (0,255,0) or specular (255,255,0).
+                    .filter(|&p| sem[(i * 3 + 1) * px + p] > 0.0)
+                    .count()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn object_crops_always_hold_a_non_lambertian_pixel() {
+        let (_dir, mut set) = tiny_set();
+        assert!(
+            set.frames.iter().all(|f| !f.non_lambertian.is_empty()),
+            "the tiny set has transparent or specular objects in every frame"
+        );
+        set.object_crops = 1.0;
+        for seed in 0..4 {
+            let counts = non_lambertian_per_crop(&set, seed);
+            assert!(counts.iter().all(|&c| c > 0), "seed {seed}: {counts:?}");
+        }
+        // Uniform crops of the same frames miss them at times: the option is what places them.
+        set.object_crops = 0.0;
+        let misses: usize = (0..4)
+            .map(|seed| {
+                non_lambertian_per_crop(&set, seed)
+                    .iter()
+                    .filter(|&&c| c == 0)
+                    .count()
+            })
+            .sum();
+        assert!(
+            misses > 0,
+            "uniform 64x64 crops of 128x64 frames all held an object"
+        );
     }
 }

@@ -83,6 +83,14 @@ pub(crate) fn positive_weight(s: &str) -> std::result::Result<f32, String> {
     }
 }
 
+/// A probability in [0, 1].
+pub(crate) fn probability(s: &str) -> std::result::Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(p) if (0.0..=1.0).contains(&p) => Ok(p),
+        _ => Err(format!("{s:?}: must be a probability from 0 to 1")),
+    }
+}
+
 /// `MIN,MAX` metres with 0 <= MIN < MAX.
 pub(crate) fn parse_range(s: &str) -> Result<didsee_proto::DepthRange> {
     let v: Vec<f32> = s

@@ -20,7 +20,7 @@ use super::run::{
     copy_model_folder, latest, progress, resume_point, save_checkpoint, step_rng, TrainLog,
     TrainerState,
 };
-use super::{parse_crop, positive_weight, Common};
+use super::{parse_crop, positive_weight, probability, Common};
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
@@ -35,6 +35,10 @@ pub struct TrainArgs {
     /// paper: 1). The logged losses are the weighted means.
     #[arg(long, default_value_t = 1.0, value_parser = positive_weight)]
     object_weight: f32,
+    /// Probability that a crop is placed to hold a transparent or specular pixel (the
+    /// paper: 0, uniform crops). Useful with crops much smaller than the frame.
+    #[arg(long, default_value_t = 0.0, value_parser = probability)]
+    object_crops: f32,
     /// AdamW learning rate (the paper: 5e-5).
     #[arg(long, default_value_t = 5e-5)]
     lr: f64,
@@ -82,6 +86,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         &pb,
     )?;
     data.object_weight = a.object_weight;
+    data.object_crops = a.object_crops;
     pb.finish_and_clear();
     check_crop(crop, (data.width, data.height)).map_err(anyhow::Error::msg)?;
     let vars = named_vars(&trainer.varmap)?;
