@@ -6,7 +6,7 @@ use candle_nn::{linear, linear_no_bias, Linear, VarBuilder};
 
 use crate::blocks::conv1x1;
 use crate::error::Result;
-use crate::layers::{geglu, group_norm, layer_norm, softmax_last_dim, GroupNorm, LayerNorm};
+use crate::layers::{geglu, group_norm, layer_norm, softmax_scaled_last_dim, GroupNorm, LayerNorm};
 
 /// Where a self-attention layer takes its keys and values from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -89,8 +89,7 @@ impl Attention {
             }
         };
         let (k, v) = (self.split_heads(&k)?, self.split_heads(&v)?);
-        let scores = (q.matmul(&k.t()?)? * self.scale)?;
-        let probs = softmax_last_dim(&scores)?;
+        let probs = softmax_scaled_last_dim(&q.matmul(&k.t()?)?, self.scale)?;
         let out = probs.matmul(&v)?; // [B, H, N, D]
         let (b, h, n, d) = out.dims4()?;
         let out = out.transpose(1, 2)?.reshape((b, n, h * d))?;

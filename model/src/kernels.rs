@@ -242,10 +242,57 @@ pub fn exp(x: f32) -> f32 {
     p * scale
 }
 
-/// Mean and 1/sqrt(variance + eps) of one (sample, group) block, with f64 sums.
+/// Softmax of `scale * row` over every row of `row_len` values of `x`: one pass for the
+/// maximum, one for the exponentials and their sum, one to normalise, per parallel task.
+/// candle's softmax calls libm's expf per element (7% of a 320x240 request in `perf`), and
+/// the attention scale is a separate op in front of it.
+pub fn softmax_rows(x: &[f32], row_len: usize, scale: f32) -> Vec<f32> {
+    let mut out = vec![0f32; x.len()];
+    let rows_per_task = (4096 / row_len.max(1)).max(1);
+    out.par_chunks_mut(rows_per_task * row_len.max(1))
+        .zip(x.par_chunks(rows_per_task * row_len.max(1)))
+        .for_each(|(o, xs)| {
+            for (orow, row) in o.chunks_exact_mut(row_len).zip(xs.chunks_exact(row_len)) {
+                let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v * scale));
+                // No running sum in this loop: a float reduction would keep it scalar.
+                for (y, &v) in orow.iter_mut().zip(row) {
+                    *y = exp(v * scale - max);
+                }
+                let inv = 1.0 / sum8(orow);
+                for y in orow.iter_mut() {
+                    *y *= inv;
+                }
+            }
+        });
+    out
+}
+
+/// A sum with eight independent accumulators, so the additions vectorise.
+fn sum8(xs: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let mut chunks = xs.chunks_exact(8);
+    for c in &mut chunks {
+        for i in 0..8 {
+            acc[i] += c[i];
+        }
+    }
+    acc.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>()
+}
+
+/// Mean and 1/sqrt(variance + eps) of one (sample, group) block, with f64 sums. Eight
+/// independent accumulators, so the additions pipeline instead of waiting on each other.
 fn group_stats(xs: &[f32], eps: f64) -> (f64, f64) {
-    let (mut sum, mut sq) = (0f64, 0f64);
-    for &v in xs {
+    let (mut sums, mut sqs) = ([0f64; 8], [0f64; 8]);
+    let mut chunks = xs.chunks_exact(8);
+    for c in &mut chunks {
+        for i in 0..8 {
+            let v = c[i] as f64;
+            sums[i] += v;
+            sqs[i] += v * v;
+        }
+    }
+    let (mut sum, mut sq): (f64, f64) = (sums.iter().sum(), sqs.iter().sum());
+    for &v in chunks.remainder() {
         sum += v as f64;
         sq += (v as f64) * (v as f64);
     }

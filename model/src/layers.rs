@@ -475,17 +475,47 @@ pub fn geglu(h: &Tensor) -> Result<Tensor> {
 
 /// Softmax over the last dimension: fused when no gradient is recorded.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
-    Ok(if x.track_op() {
-        candle_nn::ops::softmax(x, D::Minus1)?
-    } else {
-        candle_nn::ops::softmax_last_dim(x)?
-    })
+    softmax_scaled_last_dim(x, 1.0)
+}
+
+/// Softmax of `scale * x` over the last dimension (attention scores and their scale): one
+/// fused CPU pass ([`kernels::softmax_rows`]) when no gradient is recorded, candle's
+/// differentiable ops otherwise.
+pub fn softmax_scaled_last_dim(x: &Tensor, scale: f64) -> Result<Tensor> {
+    if x.track_op() {
+        return Ok(candle_nn::ops::softmax(&(x * scale)?, D::Minus1)?);
+    }
+    let cpu_f32 = matches!(x.device(), Device::Cpu) && x.dtype() == DType::F32;
+    let row = x.dims().last().copied().unwrap_or(0);
+    if !cpu_f32 || row == 0 {
+        return Ok(candle_nn::ops::softmax_last_dim(&(x * scale)?)?);
+    }
+    let out = kernels::softmax_rows(&values(x)?, row, scale as f32);
+    Ok(Tensor::from_vec(out, x.dims(), x.device())?)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use candle_nn::VarMap;
+
+    #[test]
+    fn fused_scaled_softmax_matches_candle() {
+        let dev = Device::Cpu;
+        for (shape, scale) in [
+            ((2, 3, 7, 13), 0.35),
+            ((1, 1, 5, 640), 1.0),
+            ((2, 1, 3, 1), -2.0),
+        ] {
+            let x = (Tensor::randn(0f32, 3., shape, &dev).unwrap())
+                .contiguous()
+                .unwrap();
+            let ours = softmax_scaled_last_dim(&x, scale).unwrap();
+            let want = candle_nn::ops::softmax_last_dim(&(&x * scale).unwrap()).unwrap();
+            let e = max_abs(&ours, &want);
+            assert!(e < 1e-6, "{shape:?} scale {scale}: {e}");
+        }
+    }
 
     #[test]
     fn fused_geglu_matches_candles_exact_gelu() {
