@@ -222,8 +222,8 @@ fn erf(x: f32) -> f32 {
 }
 
 /// e^x in f32 without a libm call, so loops over it vectorise: x = n ln2 + r with |r| <=
-/// ln2 / 2, e^r by its degree-6 Taylor polynomial (truncation below 1.2e-7 relative), 2^n
-/// built in the exponent bits. Within 2 ulp of libm's expf on [-87, 88]; the argument is
+/// ln2 / 2, e^r by its degree-6 Taylor polynomial, 2^n built in the exponent bits. Relative
+/// error below 4e-7 (a few ulp) against libm's expf on [-87, 88] (tested); the argument is
 /// clamped there (e^-87 is about 1.6e-38, the smallest normal range), NaN stays NaN.
 /// libm's expf was 7-10% of a 320x240 request in `perf` (SiLU after every GroupNorm, GELU).
 #[inline(always)]
@@ -246,7 +246,9 @@ pub fn exp(x: f32) -> f32 {
 /// maximum, one for the exponentials and their sum, one to normalise, per parallel task.
 /// candle's softmax calls libm's expf per element (7% of a 320x240 request in `perf`), and
 /// the attention scale is a separate op in front of it.
+/// `row_len` must be positive and divide `x.len()`.
 pub fn softmax_rows(x: &[f32], row_len: usize, scale: f32) -> Vec<f32> {
+    debug_assert!(row_len > 0 && x.len() % row_len == 0);
     let mut out = vec![0f32; x.len()];
     let rows_per_task = (4096 / row_len.max(1)).max(1);
     out.par_chunks_mut(rows_per_task * row_len.max(1))

@@ -6,8 +6,9 @@
 //!   passes (tested against candle's own): candle's im2col convolution and its composed
 //!   GroupNorm backward (strided reductions) were the slowest parts of both inference and
 //!   training here. Other convolutions with k > 1 run, in inference, this project's im2col and
-//!   one candle matmul; in training, candle's convolution.
-//! - LayerNorm and softmax: candle's fused kernels when no tensor in the op tracks a gradient;
+//!   one candle matmul per sample; in training, candle's convolution.
+//! - LayerNorm: candle's fused kernel, softmax (CPU f32): this project's
+//!   ([`kernels::softmax_rows`]), when no tensor in the op tracks a gradient;
 //!   differentiable formulations when one does, because the fused ones record NO backward and a
 //!   model using them trains silently wrong (`../shared/notes/candle.md`).
 
@@ -28,6 +29,9 @@ pub struct Conv2d {
     weight: Tensor,
     bias: Option<Tensor>,
     config: Conv2dConfig,
+    /// `[Cout, Cin*k*k (+1 bias column)]` for the im2col gemm, built on first use. Only
+    /// inference takes that path, where the weight is an untracked (immutable) tensor.
+    im2col_weight: std::sync::OnceLock<(Tensor, usize)>,
 }
 
 impl Conv2d {
@@ -36,6 +40,7 @@ impl Conv2d {
             weight,
             bias,
             config,
+            im2col_weight: std::sync::OnceLock::new(),
         }
     }
 
@@ -123,14 +128,20 @@ impl Conv2d {
             padding: self.config.padding,
         };
         let (ho, wo) = shape.out_size();
-        let taps = cin * k * k;
-        let weight = self.weight.reshape((cout, taps))?;
-        let (weight, rows) = match &self.bias {
-            Some(bias) => (
-                Tensor::cat(&[&weight, &bias.reshape((cout, 1))?], 1)?,
-                taps + 1,
-            ),
-            None => (weight, taps),
+        let (weight, rows) = match self.im2col_weight.get() {
+            Some(built) => built.clone(),
+            None => {
+                let taps = cin * k * k;
+                let weight = self.weight.reshape((cout, taps))?;
+                let built = match &self.bias {
+                    Some(bias) => (
+                        Tensor::cat(&[&weight, &bias.reshape((cout, 1))?], 1)?,
+                        taps + 1,
+                    ),
+                    None => (weight, taps),
+                };
+                self.im2col_weight.get_or_init(|| built).clone()
+            }
         };
         let cols = Tensor::from_vec(
             kernels::im2col(&values(x)?, shape, self.bias.is_some()),
@@ -482,13 +493,20 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 /// fused CPU pass ([`kernels::softmax_rows`]) when no gradient is recorded, candle's
 /// differentiable ops otherwise.
 pub fn softmax_scaled_last_dim(x: &Tensor, scale: f64) -> Result<Tensor> {
+    let scaled = || -> Result<Tensor> {
+        Ok(if scale == 1.0 {
+            x.clone()
+        } else {
+            (x * scale)?
+        })
+    };
     if x.track_op() {
-        return Ok(candle_nn::ops::softmax(&(x * scale)?, D::Minus1)?);
+        return Ok(candle_nn::ops::softmax(&scaled()?, D::Minus1)?);
     }
     let cpu_f32 = matches!(x.device(), Device::Cpu) && x.dtype() == DType::F32;
     let row = x.dims().last().copied().unwrap_or(0);
     if !cpu_f32 || row == 0 {
-        return Ok(candle_nn::ops::softmax_last_dim(&(x * scale)?)?);
+        return Ok(candle_nn::ops::softmax_last_dim(&scaled()?)?);
     }
     let out = kernels::softmax_rows(&values(x)?, row, scale as f32);
     Ok(Tensor::from_vec(out, x.dims(), x.device())?)

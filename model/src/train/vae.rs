@@ -97,14 +97,28 @@ impl VaeTrainer {
         noise: &Tensor,
         weights: &Tensor,
     ) -> Result<VaeLosses> {
+        let (b, _, h, w) = images.dims4()?;
+        let map = weights.reshape((b, 1, 1, 1))?.broadcast_as((b, 1, h, w))?;
+        self.pixel_weighted_losses(images, noise, &map)
+    }
+
+    /// As [`Self::losses`], with the reconstruction term a `weights` [B, 1, H, W]-weighted
+    /// mean over every pixel of every image (channels averaged): faint details that matter
+    /// downstream, such as a transparent object in an RGB frame, can be weighted up.
+    pub fn pixel_weighted_losses(
+        &self,
+        images: &Tensor,
+        noise: &Tensor,
+        weights: &Tensor,
+    ) -> Result<VaeLosses> {
         let lat = self.vae.config.latent_channels;
         let moments = self.vae.encode_moments(images)?;
         let mean = moments.narrow(1, 0, lat)?;
         let logvar = moments.narrow(1, lat, lat)?.clamp(-30f32, 20f32)?;
         let z = (&mean + (logvar.affine(0.5, 0.0)?.exp()? * noise)?)?;
         let recon = self.vae.decode(&z)?;
-        let per_image = (recon - images)?.abs()?.flatten_from(1)?.mean(1)?;
-        let reconstruction = ((per_image * weights)?.sum_all()? / weights.sum_all()?)?;
+        let per_pixel = (recon - images)?.abs()?.mean_keepdim(1)?;
+        let reconstruction = ((per_pixel * weights)?.sum_all()? / weights.sum_all()?)?;
         let kl = ((mean.sqr()? + logvar.exp()?)? - 1.0)?
             .sub(&logvar)?
             .affine(0.5, 0.0)?
@@ -210,6 +224,51 @@ mod tests {
         let both = t.weighted_losses(&x, &noise, &w).unwrap().reconstruction;
         let expect = (3.0 * one(0) + one(1)) / 4.0;
         assert!((both - expect).abs() < 1e-5, "{both} vs {expect}");
+        // A pixel map that only covers the first image is that image's loss alone.
+        let (_, _, h, wd) = x.dims4().unwrap();
+        let map = Tensor::cat(
+            &[
+                Tensor::ones((1, 1, h, wd), DType::F32, &dev).unwrap(),
+                Tensor::zeros((1, 1, h, wd), DType::F32, &dev).unwrap(),
+            ],
+            0,
+        )
+        .unwrap();
+        let first = t.pixel_weighted_losses(&x, &noise, &map).unwrap();
+        assert!((first.reconstruction - one(0)).abs() < 1e-5);
+        // Against a hand-computed mean: with zero noise the latent is the posterior mean, so
+        // the reconstruction is decode(mean); a map that varies inside each image.
+        let mean = t.vae.encode_mean(&x).unwrap();
+        let recon: Vec<f32> = t
+            .vae
+            .decode(&mean)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let xs: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+        let px = h * wd;
+        let weight = |b: usize, p: usize| 1.0 + ((b * 7 + p) % 5) as f32;
+        let (mut num, mut den) = (0f64, 0f64);
+        for b in 0..2 {
+            for p in 0..px {
+                let err: f32 = (0..3)
+                    .map(|c| (recon[(b * 3 + c) * px + p] - xs[(b * 3 + c) * px + p]).abs())
+                    .sum::<f32>()
+                    / 3.0;
+                num += f64::from(err * weight(b, p));
+                den += f64::from(weight(b, p));
+            }
+        }
+        let map: Vec<f32> = (0..2 * px).map(|i| weight(i / px, i % px)).collect();
+        let map = Tensor::from_vec(map, (2, 1, h, wd), &dev).unwrap();
+        let got = t
+            .pixel_weighted_losses(&x, &noise, &map)
+            .unwrap()
+            .reconstruction;
+        let want = (num / den) as f32;
+        assert!((got - want).abs() < 1e-5, "{got} vs {want}");
     }
 
     #[test]

@@ -177,6 +177,17 @@ impl TrainingSet {
         crop: (usize, usize),
         device: &Device,
     ) -> candle_core::Result<DepthBatch> {
+        Ok(self.draw(rng, n, crop, device)?.0)
+    }
+
+    /// [`Self::batch`], and which pixels of the crops are non-Lambertian, `[n, 1, h, w]` (1 or 0).
+    fn draw(
+        &self,
+        rng: &mut Rng,
+        n: usize,
+        crop: (usize, usize),
+        device: &Device,
+    ) -> candle_core::Result<(DepthBatch, Tensor)> {
         let (cw, ch) = crop;
         let px = cw * ch;
         let mut rgb = vec![0f32; n * 3 * px];
@@ -185,6 +196,7 @@ impl TrainingSet {
         let mut valid = vec![0f32; n * px];
         let mut sem = vec![0f32; n * 3 * px];
         let mut sem_weight = vec![1f32; n * px];
+        let mut non_lambertian = vec![0f32; n * px];
         for b in 0..n {
             let f = &self.frames[rng.int(0, self.frames.len() as u32 - 1) as usize];
             let (x0, y0) = self.crop_origin(rng, f, crop);
@@ -198,6 +210,9 @@ impl TrainingSet {
                     let colour = self.palette[class as usize];
                     let weight = if class >= 1 { self.object_weight } else { 1.0 };
                     sem_weight[b * px + dst] = weight;
+                    if class >= FIRST_NON_LAMBERTIAN_CLASS {
+                        non_lambertian[b * px + dst] = 1.0;
+                    }
                     for c in 0..3 {
                         rgb[(b * 3 + c) * px + dst] = f.rgb[3 * src + c] as f32 / 255.0 * 2.0 - 1.0;
                         depth_in[(b * 3 + c) * px + dst] = f.depth_in[src];
@@ -211,14 +226,16 @@ impl TrainingSet {
                 }
             }
         }
-        Ok(DepthBatch {
+        let batch = DepthBatch {
             rgb: Tensor::from_vec(rgb, (n, 3, ch, cw), device)?,
             depth_in: Tensor::from_vec(depth_in, (n, 3, ch, cw), device)?,
             depth_gt: Tensor::from_vec(depth_gt, (n, 1, ch, cw), device)?,
             depth_valid: Tensor::from_vec(valid, (n, 1, ch, cw), device)?,
             semantic_gt: Tensor::from_vec(sem, (n, 3, ch, cw), device)?,
             semantic_valid: Tensor::from_vec(sem_weight, (n, 1, ch, cw), device)?,
-        })
+        };
+        let mask = Tensor::from_vec(non_lambertian, (n, 1, ch, cw), device)?;
+        Ok((batch, mask))
     }
 
     /// The top-left corner of a `crop` inside the frame: uniform, or with probability
@@ -250,21 +267,25 @@ impl TrainingSet {
     }
 
     /// The autoencoder's diet: for `n` crops, their RGB, ground-truth depth (holes taken from
-    /// the filled input), filled input depth and palette image, `[4n, 3, h, w]`.
+    /// the filled input), filled input depth and palette image, `[4n, 3, h, w]`, and which
+    /// pixels of each crop are transparent or specular, `[n, 1, h, w]` (1 or 0).
     pub fn vae_images(
         &self,
         rng: &mut Rng,
         n: usize,
         crop: (usize, usize),
         device: &Device,
-    ) -> candle_core::Result<Tensor> {
-        let b = self.batch(rng, n, crop, device)?;
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        let (b, non_lambertian) = self.draw(rng, n, crop, device)?;
         // depth_valid is a loss weight; the autoencoder only needs where the GT exists.
         let valid = b.depth_valid.gt(0f64)?.to_dtype(candle_core::DType::F32)?;
         let holes = (1.0 - &valid)?;
         let gt = ((&b.depth_gt * &valid)? + (b.depth_in.narrow(1, 0, 1)? * holes)?)?
             .repeat((1, 3, 1, 1))?;
-        Tensor::cat(&[&b.rgb, &gt, &b.depth_in, &b.semantic_gt], 0)
+        Ok((
+            Tensor::cat(&[&b.rgb, &gt, &b.depth_in, &b.semantic_gt], 0)?,
+            non_lambertian,
+        ))
     }
 }
 
@@ -331,14 +352,23 @@ mod tests {
         );
         // The autoencoder's images do not depend on the loss weights.
         let vae = |set: &TrainingSet| {
-            values(
-                &set.vae_images(&mut Rng::new(7), 2, (64, 64), &Device::Cpu)
-                    .unwrap(),
-            )
+            let (images, non_lambertian) = set
+                .vae_images(&mut Rng::new(7), 2, (64, 64), &Device::Cpu)
+                .unwrap();
+            (values(&images), values(&non_lambertian))
         };
         let heavy = vae(&set);
         set.object_weight = 1.0;
         assert_eq!(heavy, vae(&set));
+        // The mask marks the transparent and specular pixels of the same crops.
+        let want: Vec<f32> = (0..pv.len())
+            .map(|i| {
+                let (b, p) = (i / px, i % px);
+                f32::from(u8::from(sem[(b * 3 + 1) * px + p] > 0.0))
+            })
+            .collect();
+        assert_eq!(heavy.1, want);
+        assert!(want.iter().any(|&m| m > 0.0));
     }
 
     /// Transparent and specular pixels (palette green, yellow) in each crop of a batch.
@@ -355,6 +385,44 @@ mod tests {
                     .count()
             })
             .collect()
+    }
+
+    /// Every corner drawn for a frame with one non-Lambertian pixel keeps the crop inside
+    /// the frame and that pixel inside the crop, and the draws reach both ends of the range.
+    #[test]
+    fn object_crop_corners_hold_the_pixel_and_stay_inside() {
+        let (_dir, mut set) = tiny_set();
+        set.object_crops = 1.0;
+        let (w, h) = (set.width, set.height);
+        let crop = (64, 32);
+        for (px, py) in [(0, 0), (w - 1, 0), (w - 1, h - 1), (70, 20), (10, h - 1)] {
+            let frame = Frame {
+                rgb: Vec::new(),
+                depth_in: Vec::new(),
+                depth_gt: Vec::new(),
+                class: Vec::new(),
+                non_lambertian: vec![(py * w + px) as u32],
+            };
+            let (mut xs, mut ys) = (Vec::new(), Vec::new());
+            let mut rng = Rng::new(px as u64 * 1000 + py as u64);
+            for _ in 0..400 {
+                let (x0, y0) = set.crop_origin(&mut rng, &frame, crop);
+                assert!(
+                    x0 + crop.0 <= w && y0 + crop.1 <= h,
+                    "({x0}, {y0}) leaves the frame"
+                );
+                assert!((x0..x0 + crop.0).contains(&px), "x0 {x0} misses x {px}");
+                assert!((y0..y0 + crop.1).contains(&py), "y0 {y0} misses y {py}");
+                xs.push(x0);
+                ys.push(y0);
+            }
+            let ends = |v: &[usize], pos: usize, size: usize, free: usize| {
+                let (lo, hi) = ((pos + 1).saturating_sub(size), pos.min(free));
+                v.contains(&lo) && v.contains(&hi)
+            };
+            assert!(ends(&xs, px, crop.0, w - crop.0), "x span ends at {px}");
+            assert!(ends(&ys, py, crop.1, h - crop.1), "y span ends at {py}");
+        }
     }
 
     #[test]

@@ -17,7 +17,7 @@ use didsee_service::train::{check_crop, TrainingSet};
 use serde_json::json;
 
 use super::run::{progress, resume_point, save_checkpoint, step_rng, TrainLog, TrainerState};
-use super::{parse_crop, parse_range, positive_weight, Common};
+use super::{parse_crop, parse_range, positive_weight, probability, Common};
 
 #[derive(Args, Debug)]
 pub struct TrainVaeArgs {
@@ -43,6 +43,14 @@ pub struct TrainVaeArgs {
     /// weigh 1.
     #[arg(long, default_value_t = 1.0, value_parser = positive_weight)]
     output_weight: f32,
+    /// Reconstruction weight of the transparent and specular pixels of the RGB images
+    /// against the rest (1: every pixel alike). Such objects are faint in RGB, and a latent
+    /// that drops them leaves the UNet nothing to find them with.
+    #[arg(long, default_value_t = 1.0, value_parser = positive_weight)]
+    rgb_object_weight: f32,
+    /// Probability that a crop is placed to hold a transparent or specular pixel (0: uniform).
+    #[arg(long, default_value_t = 0.0, value_parser = probability)]
+    object_crops: f32,
     #[command(flatten)]
     common: Common,
 }
@@ -92,7 +100,8 @@ pub fn run(a: TrainVaeArgs) -> Result<()> {
     let dataset = eval::open(&c.dataset, &c.data, &OpenOptions::default())?;
     let pb = progress(0, 0, "loading", "frames");
     let palette = didsee_model::small::PALETTE;
-    let data = TrainingSet::load(dataset.as_ref(), range, &palette, c.limit, &pb)?;
+    let mut data = TrainingSet::load(dataset.as_ref(), range, &palette, c.limit, &pb)?;
+    data.object_crops = a.object_crops;
     pb.finish_and_clear();
     check_crop(crop, (data.width, data.height)).map_err(anyhow::Error::msg)?;
     let vars = named_vars(&trainer.varmap)?;
@@ -117,14 +126,21 @@ pub fn run(a: TrainVaeArgs) -> Result<()> {
         c.steps
     );
     // vae_images stacks [rgb; gt depth; input depth; palette], `batch` images each.
-    let weights = Tensor::from_vec(
+    let image_weights = Tensor::from_vec(
         [1.0, a.output_weight, 1.0, a.output_weight]
             .iter()
             .flat_map(|&w| std::iter::repeat_n(w, c.batch))
             .collect::<Vec<f32>>(),
-        4 * c.batch,
+        (4 * c.batch, 1, 1, 1),
         &device,
     )?;
+    // Per-pixel weights: the image's weight, times rgb_object_weight on the RGB images'
+    // transparent and specular pixels.
+    let pixel_weights = |non_lambertian: &Tensor| -> Result<Tensor> {
+        let rgb = ((non_lambertian * f64::from(a.rgb_object_weight - 1.0))? + 1.0)?;
+        let rest = Tensor::ones_like(non_lambertian)?.repeat((3, 1, 1, 1))?;
+        Ok(Tensor::cat(&[&rgb, &rest], 0)?.broadcast_mul(&image_weights)?)
+    };
     let mut log = TrainLog::open(&c.out)?;
     let pb = progress(c.steps, state.step, "train-vae", "steps");
     let lat = trainer.vae.config.latent_channels;
@@ -135,9 +151,10 @@ pub fn run(a: TrainVaeArgs) -> Result<()> {
         let mut grads = None;
         let (mut rec, mut kl) = (0f64, 0f64);
         for _ in 0..c.accumulate {
-            let images = data.vae_images(&mut rng, c.batch, crop, &device)?;
+            let (images, non_lambertian) = data.vae_images(&mut rng, c.batch, crop, &device)?;
             let noise = Tensor::randn(0f32, 1f32, latent_shape(c.batch), &device)?;
-            let l = trainer.weighted_losses(&images, &noise, &weights)?;
+            let weights = pixel_weights(&non_lambertian)?;
+            let l = trainer.pixel_weighted_losses(&images, &noise, &weights)?;
             accumulate(
                 &mut grads,
                 l.total.backward()?,
@@ -171,7 +188,9 @@ pub fn run(a: TrainVaeArgs) -> Result<()> {
     pb.finish();
     // The UNet wants unit-variance latents: measure the posterior means' spread on the data.
     let mut rng = step_rng(state.seed ^ 1, 0);
-    let images = data.vae_images(&mut rng, 8, crop, &device)?;
+    // The scale is measured on uniform crops: inference encodes whole frames.
+    data.object_crops = 0.0;
+    let (images, _) = data.vae_images(&mut rng, 8, crop, &device)?;
     let mean = trainer.vae.encode_mean(&images)?.detach();
     let std = mean
         .broadcast_sub(&mean.mean_all()?)?
