@@ -248,7 +248,7 @@ pub fn exp(x: f32) -> f32 {
 /// the attention scale is a separate op in front of it.
 /// `row_len` must be positive and divide `x.len()`.
 pub fn softmax_rows(x: &[f32], row_len: usize, scale: f32) -> Vec<f32> {
-    debug_assert!(row_len > 0 && x.len() % row_len == 0);
+    debug_assert!(row_len > 0 && x.len().is_multiple_of(row_len));
     let mut out = vec![0f32; x.len()];
     let rows_per_task = (4096 / row_len.max(1)).max(1);
     out.par_chunks_mut(rows_per_task * row_len.max(1))
