@@ -4,7 +4,8 @@
 #   A. the small autoencoder with mid-block attention: 64x64 crops, then whole frames;
 #   B. a fresh UNet on 128x128 crops (with A's small-crop weights), then whole frames (A final);
 #   C. the autoencoder without its mid-block attention (from A), crops then whole frames;
-#   D. B's UNet with C's autoencoder on whole frames, object pixels weighted 4x.
+#   D. B's UNet with C's autoencoder on whole frames, object pixels weighted 4x;
+#   E. C's autoencoder with transparent/specular RGB pixels weighted 10x, and D's UNet on it.
 # Every stage checkpoints; rerunning the script after an interruption resumes. The last call
 # of each stage always runs (with --resume): when its steps are done it only rewrites the
 # stage's model/ folder, which an interruption may have left half-written.
@@ -84,7 +85,22 @@ reached "$WORK/unet3" 600 || unet3 --steps 600 --lr 3e-4 $(resume "$WORK/unet3")
 reached "$WORK/unet3" 700 || unet3 --steps 700 --lr 3e-4 --semantic-weight 0.5 --resume
 unet3 --steps "$UNET3_STEPS" --lr 1.5e-4 --resume
 
+# E. C's autoencoder fine-tuned with the transparent and specular pixels of the RGB images
+#    weighted 10x (half the crops placed on such a pixel): 400 steps on 128x128 crops, 80 on
+#    320x192. Then D's UNet (step UNET3_STEPS) with it: 700 steps at lr 2e-4. The embedded
+#    model is step 700; later checkpoints (lr 1e-4) were worse on the validation set.
+reached "$WORK/vae6" 400 || $didsee train-vae --data "$WORK/train" --init "$WORK/vae3/model" \
+    --out "$WORK/vae6" --steps 400 --batch 2 --crop 128x128 --lr 5e-4 --output-weight 4 \
+    --rgb-object-weight 10 --object-crops 0.5 --checkpoint-every 100 $(resume "$WORK/vae6")
+$didsee train-vae --data "$WORK/train" --out "$WORK/vae6" --steps 480 --batch 2 \
+    --crop 320x192 --lr 2.5e-4 --output-weight 4 --rgb-object-weight 10 --checkpoint-every 40 \
+    --resume
+model_with_vae "$WORK/unet3/model" "$WORK/vae6/model" "$WORK/init6"
+$didsee train --data "$WORK/train" --init "$WORK/init6" --out "$WORK/unet6" --steps 700 \
+    --batch 2 --crop 320x192 --lr 2e-4 --object-weight 4 --checkpoint-every 100 --seed 6 \
+    $(resume "$WORK/unet6")
+
 rm -rf models/embedded
-cp -r "$WORK/unet3/model" models/embedded
+cp -r "$WORK/unet6/model" models/embedded
 echo "models/embedded updated; rebuild (cargo build --release -p didsee-service) to embed it, then:"
 echo "  $didsee eval --dataset synthetic --root $WORK/heldout --backend didsee,fill --out $WORK/eval"
