@@ -76,7 +76,7 @@ $didsee train-vae --data "$WORK/train" --out "$WORK/vae3" \
 # D. B's final UNet with C's autoencoder on 320x192 crops, object pixels weighted 4x, lr 3e-4:
 #    600 steps at the paper's semantic weight 0.1, then 100 at 0.5 (tried because the class
 #    map stayed collapsed; depth got worse), then back to 0.1 at lr 1.5e-4 up to UNET3_STEPS.
-#    The embedded model is step 800: runs on to step 1400 (lr 7.5e-5 from 1050, --accumulate
+#    Session 3 embedded step 800 (stage E starts from it): runs on to step 1400 (lr 7.5e-5 from 1050, --accumulate
 #    2) did not improve the object metrics on a validation set (synth --seed 3).
 model_with_vae "$WORK/unet2/model" "$WORK/vae3/model" "$WORK/init3"
 unet3() { $didsee train --data "$WORK/train" --init "$WORK/init3" --out "$WORK/unet3" \
