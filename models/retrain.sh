@@ -5,7 +5,8 @@
 #   B. a fresh UNet on 128x128 crops (with A's small-crop weights), then whole frames (A final);
 #   C. the autoencoder without its mid-block attention (from A), crops then whole frames;
 #   D. B's UNet with C's autoencoder on whole frames, object pixels weighted 4x;
-#   E. C's autoencoder with transparent/specular RGB pixels weighted 10x, and D's UNet on it.
+#   E. C's autoencoder with transparent/specular RGB pixels weighted 10x, and D's UNet on it;
+#   F. E's UNet fine-tuned with a per-image object RMSE term added to the loss.
 # Every stage checkpoints; rerunning the script after an interruption resumes. The last call
 # of each stage always runs (with --resume): when its steps are done it only rewrites the
 # stage's model/ folder, which an interruption may have left half-written.
@@ -88,7 +89,7 @@ unet3 --steps "$UNET3_STEPS" --lr 1.5e-4 --resume
 # E. C's autoencoder fine-tuned with the transparent and specular pixels of the RGB images
 #    weighted 10x (half the crops placed on such a pixel): 400 steps on 128x128 crops, 80 on
 #    320x192. Then D's UNet (step UNET3_STEPS) with it: 700 steps at lr 2e-4. The embedded
-#    model is step 700; later checkpoints (lr 1e-4) were worse on the validation set.
+#    model of session 4 is step 700; later checkpoints (lr 1e-4) were worse on validation.
 reached "$WORK/vae6" 400 || $didsee train-vae --data "$WORK/train" --init "$WORK/vae3/model" \
     --out "$WORK/vae6" --steps 400 --batch 2 --crop 128x128 --lr 5e-4 --output-weight 4 \
     --rgb-object-weight 10 --object-crops 0.5 --checkpoint-every 100 $(resume "$WORK/vae6")
@@ -100,7 +101,14 @@ $didsee train --data "$WORK/train" --init "$WORK/init6" --out "$WORK/unet6" --st
     --batch 2 --crop 320x192 --lr 2e-4 --object-weight 4 --checkpoint-every 100 --seed 6 \
     $(resume "$WORK/unet6")
 
+# F. E's UNet, lr 5e-5, with --object-rmse-weight 1: FINAL_STEP is the checkpoint chosen on
+#    the validation set (synth --count 100 --seed 3; see models/README.md).
+FINAL_STEP=${FINAL_STEP:-600}
+$didsee train --data "$WORK/train" --init "$WORK/unet6/model" --out "$WORK/unet9" \
+    --steps "$FINAL_STEP" --batch 2 --crop 320x192 --lr 5e-5 --object-weight 4 \
+    --object-rmse-weight 1 --checkpoint-every 25 --seed 9 $(resume "$WORK/unet9")
+
 rm -rf models/embedded
-cp -r "$WORK/unet6/model" models/embedded
+cp -r "$WORK/unet9/model" models/embedded
 echo "models/embedded updated; rebuild (cargo build --release -p didsee-service) to embed it, then:"
 echo "  $didsee eval --dataset synthetic --root $WORK/heldout --backend didsee,fill --out $WORK/eval"

@@ -234,3 +234,58 @@ fn camera_faster_than_backend_two_subscribers_see_newest_untorn_frames() {
         .unwrap_or(0);
     assert!(dropped > 0, "status shows no dropped frames: {text}");
 }
+
+/// The initial environment of a running process, one `KEY=VALUE` per line. glibc parses
+/// `GLIBC_TUNABLES` in that memory and cuts it at each `:` (the process itself reads an intact
+/// copy), so a value with several tunables shows as several lines here.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn environ_of(pid: u32) -> String {
+    let raw = std::fs::read(format!("/proc/{pid}/environ")).expect("environ");
+    String::from_utf8_lossy(&raw).replace('\0', "\n")
+}
+
+/// didsee re-executes itself with glibc heap tunables (service/src/heap.rs): same pid, so
+/// signals and supervisors still reach it, and a user's own GLIBC_TUNABLES wins.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+#[test]
+fn daemon_runs_with_a_heap_that_keeps_freed_memory_unless_the_user_chose() {
+    let serve = |service: &str, tunables: Option<&str>| {
+        let mut cmd = Command::new(didsee_bin());
+        cmd.args(["serve", "--service", service, "--backend", "fill"])
+            .env("DIDSEE_LOG", "warn");
+        match tunables {
+            Some(t) => cmd.env("GLIBC_TUNABLES", t),
+            None => cmd.env_remove("GLIBC_TUNABLES"),
+        };
+        let p = Proc::spawn(cmd);
+        p.expect_line("didsee: ready", Duration::from_secs(30));
+        p
+    };
+    let service = unique_service("heap-default");
+    let p = serve(&service, None);
+    let env = environ_of(p.child.id());
+    let lines: Vec<&str> = env.lines().collect();
+    assert!(
+        lines.contains(&"GLIBC_TUNABLES=glibc.malloc.mmap_threshold=268435456")
+            && lines.contains(&"glibc.malloc.trim_threshold=1073741824"),
+        "{env}"
+    );
+    run_ok(loadgen(&[
+        "roundtrip",
+        "--service",
+        &service,
+        "--requests",
+        "2",
+    ]));
+    p.signal(Signal::SIGTERM);
+
+    let service = unique_service("heap-user");
+    let p = serve(&service, Some("glibc.malloc.arena_max=1"));
+    let env = environ_of(p.child.id());
+    assert!(
+        env.lines()
+            .any(|l| l == "GLIBC_TUNABLES=glibc.malloc.arena_max=1"),
+        "{env}"
+    );
+    assert!(!env.contains("mmap_threshold"), "{env}");
+}

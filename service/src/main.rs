@@ -1,12 +1,14 @@
 //! `didsee`: the daemon and its command-line clients.
 
 mod cli;
+mod heap;
 
 use std::process::ExitCode;
 
 use clap::Parser;
 
 fn main() -> ExitCode {
+    heap::reexec_with_malloc_tunables();
     let args = cli::Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(

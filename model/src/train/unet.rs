@@ -1,6 +1,11 @@
 //! The paper's recipe for the UNet: t = T-1 for every sample, one step, x0 = -v (zero
 //! terminal SNR), decoded through the frozen VAE, L1 on valid ground-truth depth plus a
 //! weighted L1 on the semantic palette image. Only the UNet's weights are `Var`s.
+//!
+//! One optional term goes beyond the paper: the per-image RMSE of depth on transparent and
+//! specular pixels ([`UNetTrainer::object_rmse_weight`], 0 by default). L1 pulls a prediction
+//! to the median of what the model cannot tell apart (on a transparent object: the object or
+//! the table behind it), which the RMSE the evaluation reports punishes.
 
 use std::path::Path;
 
@@ -10,7 +15,7 @@ use candle_nn::VarMap;
 use crate::error::Result;
 use crate::folder::ModelSource;
 use crate::pipeline::{DidSee, LoadOptions};
-use crate::train::masked_l1;
+use crate::train::{masked_l1, masked_rmse_per_image};
 
 /// One training batch of `n` crops, all `[n, C, H, W]` with H, W multiples of 64.
 #[derive(Debug, Clone)]
@@ -28,6 +33,8 @@ pub struct DepthBatch {
     pub semantic_gt: Tensor,
     /// Per-pixel loss weight of the semantic term (1 in the paper's recipe); 1 channel.
     pub semantic_valid: Tensor,
+    /// 1 on transparent and specular pixels with valid ground truth, else 0; 1 channel.
+    pub object_mask: Tensor,
 }
 
 /// Losses of one batch: `total` carries the graph, the parts are for the log.
@@ -35,6 +42,8 @@ pub struct StepLosses {
     pub total: Tensor,
     pub depth: f32,
     pub semantic: f32,
+    /// The per-image object RMSE in normalised depth units (in the total only with a weight).
+    pub object_rmse: f32,
 }
 
 pub struct UNetTrainer {
@@ -43,6 +52,8 @@ pub struct UNetTrainer {
     pub varmap: VarMap,
     /// Weight of the semantic L1 term (the paper: 0.1).
     pub semantic_weight: f64,
+    /// Weight of the per-image object RMSE term (the paper: 0, no such term).
+    pub object_rmse_weight: f64,
 }
 
 impl UNetTrainer {
@@ -53,6 +64,7 @@ impl UNetTrainer {
             model,
             varmap,
             semantic_weight: 0.1,
+            object_rmse_weight: 0.0,
         })
     }
 
@@ -67,25 +79,29 @@ impl UNetTrainer {
         let x0 = self.model.denoise(&z_rgb, &z_depth)?;
         let decoded = self.model.decode(&x0)?;
         let depth_pred = decoded.narrow(0, 0, n)?.mean_keepdim(1)?;
-        let depth = masked_l1(&depth_pred, &batch.depth_gt, &batch.depth_valid)?;
-        if self.model.tasks() < 2 {
-            let d = depth.to_scalar::<f32>()?;
-            return Ok(StepLosses {
-                total: depth,
-                depth: d,
-                semantic: 0.0,
-            });
+        let mut total = masked_l1(&depth_pred, &batch.depth_gt, &batch.depth_valid)?;
+        let depth = total.to_scalar::<f32>()?;
+        // Computed for the log at any weight: the training's view of the metric.
+        let term = masked_rmse_per_image(&depth_pred, &batch.depth_gt, &batch.object_mask)?;
+        let object_rmse = term.to_scalar::<f32>()?;
+        if self.object_rmse_weight > 0.0 {
+            total = (total + (term * self.object_rmse_weight)?)?;
         }
-        let semantic = masked_l1(
-            &decoded.narrow(0, n, n)?,
-            &batch.semantic_gt,
-            &batch.semantic_valid,
-        )?;
-        let (d, s) = (depth.to_scalar::<f32>()?, semantic.to_scalar::<f32>()?);
+        let mut semantic = 0.0;
+        if self.model.tasks() >= 2 {
+            let term = masked_l1(
+                &decoded.narrow(0, n, n)?,
+                &batch.semantic_gt,
+                &batch.semantic_valid,
+            )?;
+            semantic = term.to_scalar::<f32>()?;
+            total = (total + (term * self.semantic_weight)?)?;
+        }
         Ok(StepLosses {
-            total: (depth + (semantic * self.semantic_weight)?)?,
-            depth: d,
-            semantic: s,
+            total,
+            depth,
+            semantic,
+            object_rmse,
         })
     }
 
@@ -127,6 +143,15 @@ mod tests {
             depth_valid: Tensor::from_vec(valid, (n, 1, h, w), dev).unwrap(),
             semantic_gt: sem,
             semantic_valid: Tensor::ones((n, 1, h, w), DType::F32, dev).unwrap(),
+            // An "object" in the first image's right half only: the second has none.
+            object_mask: Tensor::from_vec(
+                (0..n * h * w)
+                    .map(|i| f32::from(i < h * w && i % w >= w / 2))
+                    .collect(),
+                (n, 1, h, w),
+                dev,
+            )
+            .unwrap(),
         }
     }
 
@@ -134,7 +159,8 @@ mod tests {
     fn every_trainable_parameter_gets_a_nonzero_gradient() {
         let dev = Device::Cpu;
         let dir = tiny();
-        let t = UNetTrainer::load(ModelSource::Dir(&dir), &dev).unwrap();
+        let mut t = UNetTrainer::load(ModelSource::Dir(&dir), &dev).unwrap();
+        t.object_rmse_weight = 0.5;
         let vars = named_vars(&t.varmap).unwrap();
         assert!(vars.len() > 50, "{} vars", vars.len());
         let grads = t.losses(&batch(&dev)).unwrap().total.backward().unwrap();
@@ -155,6 +181,31 @@ mod tests {
             "{} of {} without gradient: {bad:?}",
             bad.len(),
             vars.len()
+        );
+    }
+
+    #[test]
+    fn object_rmse_term_adds_its_weighted_value_to_the_total() {
+        let dev = Device::Cpu;
+        let dir = tiny();
+        let mut t = UNetTrainer::load(ModelSource::Dir(&dir), &dev).unwrap();
+        let b = batch(&dev);
+        let plain = t.losses(&b).unwrap();
+        assert!(plain.object_rmse > 0.0);
+        t.object_rmse_weight = 2.0;
+        let with = t.losses(&b).unwrap();
+        assert_eq!(
+            (with.depth, with.semantic, with.object_rmse),
+            (plain.depth, plain.semantic, plain.object_rmse)
+        );
+        let (p, w): (f32, f32) = (
+            plain.total.to_scalar().unwrap(),
+            with.total.to_scalar().unwrap(),
+        );
+        assert!(
+            (w - p - 2.0 * with.object_rmse).abs() < 1e-5,
+            "{p} + 2 x {} != {w}",
+            with.object_rmse
         );
     }
 

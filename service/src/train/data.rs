@@ -197,6 +197,7 @@ impl TrainingSet {
         let mut sem = vec![0f32; n * 3 * px];
         let mut sem_weight = vec![1f32; n * px];
         let mut non_lambertian = vec![0f32; n * px];
+        let mut object_mask = vec![0f32; n * px];
         for b in 0..n {
             let f = &self.frames[rng.int(0, self.frames.len() as u32 - 1) as usize];
             let (x0, y0) = self.crop_origin(rng, f, crop);
@@ -222,6 +223,7 @@ impl TrainingSet {
                     if g.is_finite() {
                         depth_gt[b * px + dst] = g;
                         valid[b * px + dst] = weight;
+                        object_mask[b * px + dst] = non_lambertian[b * px + dst];
                     }
                 }
             }
@@ -233,6 +235,7 @@ impl TrainingSet {
             depth_valid: Tensor::from_vec(valid, (n, 1, ch, cw), device)?,
             semantic_gt: Tensor::from_vec(sem, (n, 3, ch, cw), device)?,
             semantic_valid: Tensor::from_vec(sem_weight, (n, 1, ch, cw), device)?,
+            object_mask: Tensor::from_vec(object_mask, (n, 1, ch, cw), device)?,
         };
         let mask = Tensor::from_vec(non_lambertian, (n, 1, ch, cw), device)?;
         Ok((batch, mask))
@@ -369,6 +372,13 @@ mod tests {
             .collect();
         assert_eq!(heavy.1, want);
         assert!(want.iter().any(|&m| m > 0.0));
+        // The object RMSE term's mask: those pixels, where the ground truth is valid.
+        let object_mask = values(&plain.object_mask);
+        for i in 0..pv.len() {
+            let expect = if pv[i] > 0.0 { want[i] } else { 0.0 };
+            assert_eq!(object_mask[i], expect, "object mask at {i}");
+        }
+        assert!(object_mask.iter().any(|&m| m > 0.0));
     }
 
     /// Transparent and specular pixels (palette green, yellow) in each crop of a batch.

@@ -83,6 +83,14 @@ pub(crate) fn positive_weight(s: &str) -> std::result::Result<f32, String> {
     }
 }
 
+/// A loss weight that may switch its term off: finite and at least 0.
+pub(crate) fn non_negative_weight(s: &str) -> std::result::Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(w) if w.is_finite() && w >= 0.0 => Ok(w),
+        _ => Err(format!("{s:?}: must be a finite number, 0 or more")),
+    }
+}
+
 /// A probability in [0, 1].
 pub(crate) fn probability(s: &str) -> std::result::Result<f32, String> {
     match s.parse::<f32>() {

@@ -20,7 +20,7 @@ use super::run::{
     copy_model_folder, latest, progress, resume_point, save_checkpoint, step_rng, TrainLog,
     TrainerState,
 };
-use super::{parse_crop, positive_weight, probability, Common};
+use super::{non_negative_weight, parse_crop, positive_weight, probability, Common};
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
@@ -35,6 +35,12 @@ pub struct TrainArgs {
     /// paper: 1). The logged losses are the weighted means.
     #[arg(long, default_value_t = 1.0, value_parser = positive_weight)]
     object_weight: f32,
+    /// Weight of a per-image RMSE of depth on transparent and specular pixels, added to the
+    /// loss (the paper: 0, no such term). It is the object RMSE `didsee eval` reports, in
+    /// normalised depth units; L1 alone settles on the median where the model cannot tell an
+    /// object from the table behind it.
+    #[arg(long, default_value_t = 0.0, value_parser = non_negative_weight)]
+    object_rmse_weight: f64,
     /// Probability that a crop is placed to hold a transparent or specular pixel (the
     /// paper: 0, uniform crops). Useful with crops much smaller than the frame.
     #[arg(long, default_value_t = 0.0, value_parser = probability)]
@@ -71,6 +77,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let mut trainer = UNetTrainer::load(ModelSource::Dir(&source_dir), &device)
         .with_context(|| format!("loading {}", source_dir.display()))?;
     trainer.semantic_weight = a.semantic_weight;
+    trainer.object_rmse_weight = a.object_rmse_weight;
     let [lo, hi] = trainer.model.config.default_range_m;
     let range = DepthRange {
         min_m: lo,
@@ -123,7 +130,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         let t = Instant::now();
         let mut rng = step_rng(state.seed, state.step);
         let mut grads = None;
-        let (mut depth, mut semantic) = (0f64, 0f64);
+        let (mut depth, mut semantic, mut object_rmse) = (0f64, 0f64, 0f64);
         for _ in 0..c.accumulate {
             let batch = data.batch(&mut rng, c.batch, crop, &device)?;
             let l = trainer.losses(&batch)?;
@@ -135,6 +142,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
             )?;
             depth += f64::from(l.depth) / c.accumulate as f64;
             semantic += f64::from(l.semantic) / c.accumulate as f64;
+            object_rmse += f64::from(l.object_rmse) / c.accumulate as f64;
         }
         if let Some(g) = &grads {
             opt.update(g)?;
@@ -142,10 +150,11 @@ pub fn run(a: TrainArgs) -> Result<()> {
         state.step += 1;
         let secs = t.elapsed().as_secs_f64();
         state.elapsed_s += secs;
-        let loss = depth + a.semantic_weight * semantic;
+        let loss = depth + a.semantic_weight * semantic + a.object_rmse_weight * object_rmse;
         log.write(&json!({
             "step": state.step, "loss": loss, "depth_l1": depth,
             "depth_l1_m": depth * metres_per_unit, "semantic_l1": semantic,
+            "object_rmse_m": object_rmse * metres_per_unit,
             "lr": a.lr, "step_s": secs, "elapsed_s": state.elapsed_s,
         }))?;
         pb.set_position(state.step);
