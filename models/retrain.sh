@@ -101,8 +101,11 @@ $didsee train --data "$WORK/train" --init "$WORK/init6" --out "$WORK/unet6" --st
     --batch 2 --crop 320x192 --lr 2e-4 --object-weight 4 --checkpoint-every 100 --seed 6 \
     $(resume "$WORK/unet6")
 
-# F. E's UNet, lr 5e-5, with --object-rmse-weight 1: FINAL_STEP is the checkpoint chosen on
-#    the validation set (synth --count 100 --seed 3; see models/README.md).
+# F. E's UNet, lr 5e-5, with --object-rmse-weight 1. FINAL_STEP=600 is the checkpoint chosen
+#    on the validation set (synth --count 100 --seed 3) for the committed weights. A retrain
+#    gives other weights (candle's initialisation and VAE noise are unseeded) and neighbouring
+#    checkpoints differ by up to 0.012 m: choose again, with the rule in models/README.md,
+#    among the checkpoints this stage writes every 25 steps (copy them out: it keeps two).
 FINAL_STEP=${FINAL_STEP:-600}
 $didsee train --data "$WORK/train" --init "$WORK/unet6/model" --out "$WORK/unet9" \
     --steps "$FINAL_STEP" --batch 2 --crop 320x192 --lr 5e-5 --object-weight 4 \

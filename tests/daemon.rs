@@ -235,9 +235,9 @@ fn camera_faster_than_backend_two_subscribers_see_newest_untorn_frames() {
     assert!(dropped > 0, "status shows no dropped frames: {text}");
 }
 
-/// The initial environment of a running process, one `KEY=VALUE` per line. glibc parses
-/// `GLIBC_TUNABLES` in that memory and cuts it at each `:` (the process itself reads an intact
-/// copy), so a value with several tunables shows as several lines here.
+/// The initial environment of a running process, one `KEY=VALUE` per line. glibc (2.36 here)
+/// parses `GLIBC_TUNABLES` in that memory and may cut it at each `:` (the process itself reads
+/// an intact copy), so the tunables are looked for one by one.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 fn environ_of(pid: u32) -> String {
     let raw = std::fs::read(format!("/proc/{pid}/environ")).expect("environ");
@@ -245,31 +245,35 @@ fn environ_of(pid: u32) -> String {
 }
 
 /// didsee re-executes itself with glibc heap tunables (service/src/heap.rs): same pid, so
-/// signals and supervisors still reach it, and a user's own GLIBC_TUNABLES wins.
+/// signals and supervisors still reach it. Other tunables a user set are kept; a user's own
+/// heap thresholds win.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 #[test]
 fn daemon_runs_with_a_heap_that_keeps_freed_memory_unless_the_user_chose() {
     let serve = |service: &str, tunables: Option<&str>| {
         let mut cmd = Command::new(didsee_bin());
         cmd.args(["serve", "--service", service, "--backend", "fill"])
-            .env("DIDSEE_LOG", "warn");
+            .env("DIDSEE_LOG", "warn")
+            .env_remove("DIDSEE_HEAP_TUNED");
         match tunables {
             Some(t) => cmd.env("GLIBC_TUNABLES", t),
             None => cmd.env_remove("GLIBC_TUNABLES"),
         };
         let p = Proc::spawn(cmd);
         p.expect_line("didsee: ready", Duration::from_secs(30));
-        p
+        let env = environ_of(p.child.id());
+        (p, env)
     };
+    let ours = [
+        "glibc.malloc.mmap_threshold=33554432",
+        "glibc.malloc.trim_threshold=1073741824",
+    ];
+
     let service = unique_service("heap-default");
-    let p = serve(&service, None);
-    let env = environ_of(p.child.id());
-    let lines: Vec<&str> = env.lines().collect();
-    assert!(
-        lines.contains(&"GLIBC_TUNABLES=glibc.malloc.mmap_threshold=268435456")
-            && lines.contains(&"glibc.malloc.trim_threshold=1073741824"),
-        "{env}"
-    );
+    let (p, env) = serve(&service, None);
+    assert!(env.contains("GLIBC_TUNABLES=glibc.malloc."), "{env}");
+    assert!(ours.iter().all(|t| env.contains(t)), "{env}");
+    assert!(env.lines().any(|l| l == "DIDSEE_HEAP_TUNED=1"), "{env}");
     run_ok(loadgen(&[
         "roundtrip",
         "--service",
@@ -279,13 +283,21 @@ fn daemon_runs_with_a_heap_that_keeps_freed_memory_unless_the_user_chose() {
     ]));
     p.signal(Signal::SIGTERM);
 
-    let service = unique_service("heap-user");
-    let p = serve(&service, Some("glibc.malloc.arena_max=1"));
-    let env = environ_of(p.child.id());
+    let service = unique_service("heap-other");
+    let (_p, env) = serve(&service, Some("glibc.malloc.arena_max=1"));
     assert!(
-        env.lines()
-            .any(|l| l == "GLIBC_TUNABLES=glibc.malloc.arena_max=1"),
+        env.contains("GLIBC_TUNABLES=glibc.malloc.arena_max=1"),
         "{env}"
     );
-    assert!(!env.contains("mmap_threshold"), "{env}");
+    assert!(ours.iter().all(|t| env.contains(t)), "{env}");
+
+    let service = unique_service("heap-user");
+    let (_p, env) = serve(&service, Some("glibc.malloc.mmap_threshold=65536"));
+    assert!(
+        env.lines()
+            .any(|l| l == "GLIBC_TUNABLES=glibc.malloc.mmap_threshold=65536"),
+        "{env}"
+    );
+    assert!(!env.contains("trim_threshold"), "{env}");
+    assert!(!env.contains("DIDSEE_HEAP_TUNED"), "{env}");
 }

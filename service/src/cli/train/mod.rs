@@ -169,3 +169,22 @@ pub fn init_small(a: InitSmallArgs) -> Result<()> {
     );
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn loss_weights_on_the_command_line_are_checked() {
+        assert_eq!(non_negative_weight("0"), Ok(0.0));
+        assert_eq!(non_negative_weight("1.5"), Ok(1.5));
+        for bad in ["-1", "nan", "inf", "-0.5", "one"] {
+            let err = non_negative_weight(bad).unwrap_err();
+            assert!(err.contains("0 or more") && err.contains(bad), "{err}");
+        }
+        assert_eq!(positive_weight("4"), Ok(4.0));
+        for bad in ["0", "-1", "nan"] {
+            assert!(positive_weight(bad).is_err(), "{bad}");
+        }
+    }
+}
