@@ -6,7 +6,8 @@
 #   C. the autoencoder without its mid-block attention (from A), crops then whole frames;
 #   D. B's UNet with C's autoencoder on whole frames, object pixels weighted 4x;
 #   E. C's autoencoder with transparent/specular RGB pixels weighted 10x, and D's UNet on it;
-#   F. E's UNet fine-tuned with a per-image object RMSE term added to the loss.
+#   F. E's UNet fine-tuned with a per-image object RMSE term added to the loss, and the
+#      checkpoint chosen on a validation set.
 # Every stage checkpoints; rerunning the script after an interruption resumes. The last call
 # of each stage always runs (with --resume): when its steps are done it only rewrites the
 # stage's model/ folder, which an interruption may have left half-written.
@@ -101,17 +102,27 @@ $didsee train --data "$WORK/train" --init "$WORK/init6" --out "$WORK/unet6" --st
     --batch 2 --crop 320x192 --lr 2e-4 --object-weight 4 --checkpoint-every 100 --seed 6 \
     $(resume "$WORK/unet6")
 
-# F. E's UNet, lr 5e-5, with --object-rmse-weight 1. FINAL_STEP=600 is the checkpoint chosen
-#    on the validation set (synth --count 100 --seed 3) for the committed weights. A retrain
-#    gives other weights (candle's initialisation and VAE noise are unseeded) and neighbouring
-#    checkpoints differ by up to 0.012 m: choose again, with the rule in models/README.md,
-#    among the checkpoints this stage writes every 25 steps (copy them out: it keeps two).
-FINAL_STEP=${FINAL_STEP:-600}
+# F. E's UNet, lr 5e-5, with --object-rmse-weight 1, 600 steps with a checkpoint every 25
+#    (all kept). Each checkpoint and the start are evaluated on the validation set (synth
+#    --count 100 --seed 3), and examples/choose_checkpoint.rs applies the rule of
+#    models/README.md. The committed weights are step 600; a retrain gives other weights
+#    (candle's initialisation and VAE noise are unseeded) and may choose another step.
+[ -f "$WORK/val/dataset.json" ] || $didsee synth --out "$WORK/val" --count 100 --seed 3
 $didsee train --data "$WORK/train" --init "$WORK/unet6/model" --out "$WORK/unet9" \
-    --steps "$FINAL_STEP" --batch 2 --crop 320x192 --lr 5e-5 --object-weight 4 \
-    --object-rmse-weight 1 --checkpoint-every 25 --seed 9 $(resume "$WORK/unet9")
+    --steps 600 --batch 2 --crop 320x192 --lr 5e-5 --object-weight 4 \
+    --object-rmse-weight 1 --checkpoint-every 25 --keep-checkpoints 1000 --seed 9 \
+    $(resume "$WORK/unet9")
+eval_val() {
+  [ -f "$2/report.json" ] || $didsee eval --dataset synthetic --root "$WORK/val" \
+      --backend didsee --model "$1" --visuals 0 --out "$2"
+}
+eval_val "$WORK/unet6/model" "$WORK/eval9/start"
+for c in "$WORK"/unet9/checkpoint-*; do eval_val "$c" "$WORK/eval9/$(basename "$c")"; done
+chosen=$(cargo run --release -q -p didsee-service --example choose_checkpoint -- \
+    "$WORK/eval9/start" "$WORK"/eval9/checkpoint-*)
 
 rm -rf models/embedded
-cp -r "$WORK/unet9/model" models/embedded
+cp -r "$WORK/unet9/$chosen" models/embedded
+rm -f models/embedded/optimizer.safetensors models/embedded/trainer_state.json
 echo "models/embedded updated; rebuild (cargo build --release -p didsee-service) to embed it, then:"
 echo "  $didsee eval --dataset synthetic --root $WORK/heldout --backend didsee,fill --out $WORK/eval"

@@ -151,6 +151,7 @@ fn synth_train_vae_init_train_and_resume_make_a_servable_model() {
             "depth_l1",
             "depth_l1_m",
             "semantic_l1",
+            "object_rmse_m",
             "lr",
             "step_s",
         ] {
@@ -180,6 +181,61 @@ fn synth_train_vae_init_train_and_resume_make_a_servable_model() {
     .unwrap();
     assert_eq!(m.config.palette.len(), 4);
 
+    // On to step 9 with the object RMSE term and three checkpoints kept: 7 (the last one of
+    // the run above, which kept two) and the new 8 and 9.
+    let o = didsee(&[
+        "train",
+        "--data",
+        p(&data),
+        "--init",
+        p(&init),
+        "--out",
+        p(&run),
+        "--steps",
+        "9",
+        "--batch",
+        "1",
+        "--crop",
+        "64x64",
+        "--checkpoint-every",
+        "1",
+        "--keep-checkpoints",
+        "3",
+        "--object-rmse-weight",
+        "0.5",
+        "--object-crops",
+        "1",
+        "--resume",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut kept: Vec<String> = std::fs::read_dir(&run)
+        .unwrap()
+        .flatten()
+        .filter_map(|e| e.file_name().to_str().map(String::from))
+        .filter(|n| n.starts_with("checkpoint-"))
+        .collect();
+    kept.sort();
+    assert_eq!(
+        kept,
+        [
+            "checkpoint-0000007",
+            "checkpoint-0000008",
+            "checkpoint-0000009"
+        ]
+    );
+    // The logged loss is depth + 0.1 x semantic + 0.5 x the object RMSE (in normalised units:
+    // depth_l1_m / depth_l1 metres per unit), and the object-centred crops hold objects.
+    let log = log_lines(&run);
+    let mut with_objects = 0;
+    for e in &log[7..] {
+        let v = |k: &str| e[k].as_f64().unwrap();
+        let object = v("object_rmse_m") * v("depth_l1") / v("depth_l1_m");
+        let want = v("depth_l1") + 0.1 * v("semantic_l1") + 0.5 * object;
+        assert!((v("loss") - want).abs() < 1e-6 * want.max(1.0), "{e}");
+        with_objects += usize::from(object > 0.0);
+    }
+    assert!(with_objects > 0, "{log:?}");
+
     // Bad input names the flag.
     let bad = didsee(&[
         "train",
@@ -194,4 +250,20 @@ fn synth_train_vae_init_train_and_resume_make_a_servable_model() {
     ]);
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--crop 60x64"));
+    let bad = didsee(&[
+        "train",
+        "--data",
+        p(&data),
+        "--init",
+        p(&init),
+        "--out",
+        p(&t.join("x")),
+        "--object-rmse-weight=-1",
+    ]);
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        err.contains("--object-rmse-weight") && err.contains("0 or more"),
+        "{err}"
+    );
 }

@@ -39,6 +39,10 @@ pub struct Common {
     /// Steps between checkpoints (the last step always writes one).
     #[arg(long, default_value_t = 100)]
     checkpoint_every: u64,
+    /// Checkpoints kept in --out; older ones are deleted as new ones are written. Keep them
+    /// all to choose one on a validation set afterwards (`models/retrain.sh` does).
+    #[arg(long, default_value_t = 2)]
+    keep_checkpoints: usize,
     /// Seed of the crop, flip and frame choices.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -52,9 +56,13 @@ pub struct Common {
 
 impl Common {
     fn check(&self) -> Result<()> {
-        if self.steps == 0 || self.batch == 0 || self.accumulate == 0 || self.checkpoint_every == 0
+        if self.steps == 0
+            || self.batch == 0
+            || self.accumulate == 0
+            || self.checkpoint_every == 0
+            || self.keep_checkpoints == 0
         {
-            bail!("--steps, --batch, --accumulate and --checkpoint-every must be at least 1");
+            bail!("--steps, --batch, --accumulate, --checkpoint-every and --keep-checkpoints must be at least 1");
         }
         Ok(())
     }

@@ -18,9 +18,6 @@ use serde::{Deserialize, Serialize};
 
 use didsee_service::synth::rng::Rng;
 
-/// Checkpoints kept on disk (older ones are deleted once a newer one is complete).
-const KEEP_CHECKPOINTS: usize = 2;
-
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrainerState {
     /// Optimiser steps taken.
@@ -79,11 +76,12 @@ pub fn resume_point(out: &Path, resume: bool) -> Result<Option<(PathBuf, Trainer
 }
 
 /// Writes a checkpoint with `write` into a temporary folder, renames it into place, points
-/// `latest.json` at it and prunes old ones: a crash at any moment leaves the previous
-/// checkpoint intact and indexed.
+/// `latest.json` at it and prunes all but the newest `keep`: a crash at any moment leaves the
+/// previous checkpoint intact and indexed.
 pub fn save_checkpoint(
     out: &Path,
     state: &TrainerState,
+    keep: usize,
     write: impl FnOnce(&Path) -> Result<()>,
 ) -> Result<PathBuf> {
     let name = format!("checkpoint-{:07}", state.step);
@@ -122,7 +120,8 @@ pub fn save_checkpoint(
         })
         .collect();
     old.sort();
-    let excess = old.len().saturating_sub(KEEP_CHECKPOINTS);
+    // The one just written always stays.
+    let excess = old.len().saturating_sub(keep.max(1));
     for p in old.into_iter().take(excess) {
         std::fs::remove_dir_all(&p).with_context(|| format!("{}", p.display()))?;
     }

@@ -166,7 +166,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
             let unet = &trainer;
             let optimiser = &opt;
             let from = &parts_dir;
-            let written = save_checkpoint(&c.out, &state, |dir| {
+            let written = save_checkpoint(&c.out, &state, c.keep_checkpoints, |dir| {
                 copy_model_folder(
                     from,
                     dir,

@@ -178,7 +178,7 @@ pub fn run(a: TrainVaeArgs) -> Result<()> {
         pb.set_message(format!("L1 {rec:.4} KL {kl:.1}"));
         if state.step % c.checkpoint_every == 0 || state.step == c.steps {
             let (vae, optimiser) = (&trainer, &opt);
-            save_checkpoint(&c.out, &state, |dir| {
+            save_checkpoint(&c.out, &state, c.keep_checkpoints, |dir| {
                 vae.save(dir)?;
                 optimiser.save(&dir.join("optimizer.safetensors"))?;
                 Ok(())
