@@ -244,21 +244,20 @@ fn environ_of(pid: u32) -> String {
     String::from_utf8_lossy(&raw).replace('\0', "\n")
 }
 
-/// didsee re-executes itself with glibc heap tunables (service/src/heap.rs): same pid, so
-/// signals and supervisors still reach it. Other tunables a user set are kept; a user's own
-/// heap thresholds win.
+/// didsee re-executes itself with glibc heap tunables and candle's pool spin off
+/// (service/src/tuning.rs): same pid, so signals and supervisors still reach it. Other
+/// tunables a user set are kept; a user's own heap thresholds and spin limit win.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 #[test]
-fn daemon_runs_with_a_heap_that_keeps_freed_memory_unless_the_user_chose() {
-    let serve = |service: &str, tunables: Option<&str>| {
+fn daemon_runs_tuned_unless_the_user_chose() {
+    let serve = |service: &str, env: &[(&str, &str)]| {
         let mut cmd = Command::new(didsee_bin());
         cmd.args(["serve", "--service", service, "--backend", "fill"])
             .env("DIDSEE_LOG", "warn")
-            .env_remove("DIDSEE_HEAP_TUNED");
-        match tunables {
-            Some(t) => cmd.env("GLIBC_TUNABLES", t),
-            None => cmd.env_remove("GLIBC_TUNABLES"),
-        };
+            .env_remove("DIDSEE_TUNED")
+            .env_remove("GLIBC_TUNABLES")
+            .env_remove("CANDLE_BARRIER_POOL_SPIN_LIMIT")
+            .envs(env.iter().copied());
         let p = Proc::spawn(cmd);
         p.expect_line("didsee: ready", Duration::from_secs(30));
         let env = environ_of(p.child.id());
@@ -268,12 +267,14 @@ fn daemon_runs_with_a_heap_that_keeps_freed_memory_unless_the_user_chose() {
         "glibc.malloc.mmap_threshold=33554432",
         "glibc.malloc.trim_threshold=1073741824",
     ];
+    let has_line = |env: &str, line: &str| env.lines().any(|l| l == line);
 
-    let service = unique_service("heap-default");
-    let (p, env) = serve(&service, None);
+    let service = unique_service("tuned-default");
+    let (p, env) = serve(&service, &[]);
     assert!(env.contains("GLIBC_TUNABLES=glibc.malloc."), "{env}");
     assert!(ours.iter().all(|t| env.contains(t)), "{env}");
-    assert!(env.lines().any(|l| l == "DIDSEE_HEAP_TUNED=1"), "{env}");
+    assert!(has_line(&env, "CANDLE_BARRIER_POOL_SPIN_LIMIT=0"), "{env}");
+    assert!(has_line(&env, "DIDSEE_TUNED=1"), "{env}");
     run_ok(loadgen(&[
         "roundtrip",
         "--service",
@@ -283,21 +284,28 @@ fn daemon_runs_with_a_heap_that_keeps_freed_memory_unless_the_user_chose() {
     ]));
     p.signal(Signal::SIGTERM);
 
-    let service = unique_service("heap-other");
-    let (_p, env) = serve(&service, Some("glibc.malloc.arena_max=1"));
+    let service = unique_service("tuned-other");
+    let (_p, env) = serve(&service, &[("GLIBC_TUNABLES", "glibc.malloc.arena_max=1")]);
     assert!(
         env.contains("GLIBC_TUNABLES=glibc.malloc.arena_max=1"),
         "{env}"
     );
     assert!(ours.iter().all(|t| env.contains(t)), "{env}");
 
-    let service = unique_service("heap-user");
-    let (_p, env) = serve(&service, Some("glibc.malloc.mmap_threshold=65536"));
+    let service = unique_service("tuned-user");
+    let (_p, env) = serve(
+        &service,
+        &[
+            ("GLIBC_TUNABLES", "glibc.malloc.mmap_threshold=65536"),
+            ("CANDLE_BARRIER_POOL_SPIN_LIMIT", "5"),
+        ],
+    );
     assert!(
-        env.lines()
-            .any(|l| l == "GLIBC_TUNABLES=glibc.malloc.mmap_threshold=65536"),
+        has_line(&env, "GLIBC_TUNABLES=glibc.malloc.mmap_threshold=65536"),
         "{env}"
     );
     assert!(!env.contains("trim_threshold"), "{env}");
-    assert!(!env.contains("DIDSEE_HEAP_TUNED"), "{env}");
+    assert!(has_line(&env, "CANDLE_BARRIER_POOL_SPIN_LIMIT=5"), "{env}");
+    // Nothing to set: no re-execution.
+    assert!(!env.contains("DIDSEE_TUNED"), "{env}");
 }

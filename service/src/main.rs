@@ -1,14 +1,14 @@
 //! `didsee`: the daemon and its command-line clients.
 
 mod cli;
-mod heap;
+mod tuning;
 
 use std::process::ExitCode;
 
 use clap::Parser;
 
 fn main() -> ExitCode {
-    heap::reexec_with_malloc_tunables();
+    tuning::reexec_tuned();
     let args = cli::Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(

@@ -1,0 +1,82 @@
+//! Process settings that only take effect when a process starts, set by re-executing once.
+//!
+//! - **The glibc heap.** glibc hands every freed buffer over its mmap threshold back to the
+//!   kernel, so each intermediate tensor of a request is fresh memory that is page-faulted in
+//!   and zeroed again: `perf stat` of `didsee bench model` counted ~170 000 page faults for 9
+//!   requests, against ~12 000 with [`MALLOC_TUNABLES`]. glibc reads `GLIBC_TUNABLES` only at
+//!   start.
+//! - **candle's element-wise thread pool.** Its workers spin 25 000 rounds after each
+//!   operation before they sleep. On a 2-core machine, with gemm's two threads also there,
+//!   that spinning takes a core from the thread that has the next operation to run; without
+//!   it a 320x240 request took about 10 % less (README, "Measured"). candle reads
+//!   `CANDLE_BARRIER_POOL_SPIN_LIMIT` when the pool starts.
+//!
+//! Re-executing (same pid, so supervisors and signals are unaffected) avoids an `unsafe` call
+//! to `mallopt`. A variable the user set is kept as it is.
+
+/// Buffers up to 32 MiB come from the heap (glibc before 2.35 refuses a larger mmap
+/// threshold, and then setting the trim threshold would pin the threshold at 128 KiB); the
+/// heap is trimmed only past 1 GiB free. A 320x240 request with the embedded model faults
+/// in as few pages with this as with a 256 MiB threshold (README), so none of its tensors is
+/// that large.
+pub const MALLOC_TUNABLES: &str =
+    "glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=1073741824";
+
+/// candle's pool workers sleep at once after each operation.
+pub const CANDLE_SPIN: (&str, &str) = ("CANDLE_BARRIER_POOL_SPIN_LIMIT", "0");
+
+/// Set on the re-executed process, so it never re-executes again, even where the loader
+/// drops `GLIBC_TUNABLES` (setuid binaries).
+const REEXECUTED: &str = "DIDSEE_TUNED";
+
+/// `GLIBC_TUNABLES` with [`MALLOC_TUNABLES`] added, or `None` to leave it: the user's value
+/// sets a threshold itself, is not text, or this is not glibc.
+fn glibc_tunables() -> Option<String> {
+    if !cfg!(all(target_os = "linux", target_env = "gnu")) {
+        return None;
+    }
+    match std::env::var("GLIBC_TUNABLES") {
+        Err(std::env::VarError::NotPresent) => Some(MALLOC_TUNABLES.to_string()),
+        Ok(user) if user.is_empty() => Some(MALLOC_TUNABLES.to_string()),
+        Ok(user)
+            if !user.contains("glibc.malloc.mmap_threshold")
+                && !user.contains("glibc.malloc.trim_threshold") =>
+        {
+            Some(format!("{user}:{MALLOC_TUNABLES}"))
+        }
+        _ => None,
+    }
+}
+
+/// Re-executes this binary with the settings above, where the environment does not already
+/// have them. Returns only when it did not re-execute: nothing to set, it already did, or
+/// `exec` failed (then it runs on as it is).
+pub fn reexec_tuned() {
+    #[cfg(unix)]
+    {
+        use std::os::unix::process::CommandExt;
+        if std::env::var_os(REEXECUTED).is_some() {
+            return;
+        }
+        let mut set: Vec<(&str, String)> = Vec::new();
+        if let Some(t) = glibc_tunables() {
+            set.push(("GLIBC_TUNABLES", t));
+        }
+        if std::env::var_os(CANDLE_SPIN.0).is_none() {
+            set.push((CANDLE_SPIN.0, CANDLE_SPIN.1.to_string()));
+        }
+        if set.is_empty() {
+            return;
+        }
+        let Ok(exe) = std::env::current_exe() else {
+            return;
+        };
+        let mut args = std::env::args_os();
+        let mut cmd = std::process::Command::new(exe);
+        if let Some(arg0) = args.next() {
+            cmd.arg0(arg0);
+        }
+        let err = cmd.args(args).envs(set).env(REEXECUTED, "1").exec();
+        eprintln!("didsee: warning: could not re-execute with its heap and thread settings ({err}); running with the defaults");
+    }
+}
