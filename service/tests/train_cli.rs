@@ -104,7 +104,7 @@ fn synth_train_vae_init_train_and_resume_make_a_servable_model() {
     ]);
 
     let run = t.join("unet-run");
-    let train = |steps: &str, resume: bool| {
+    let train = |steps: &str, extra: &[&str]| {
         let mut args = vec![
             "train",
             "--data",
@@ -124,20 +124,18 @@ fn synth_train_vae_init_train_and_resume_make_a_servable_model() {
             "--lr",
             "1e-3",
         ];
-        if resume {
-            args.push("--resume");
-        }
+        args.extend(extra);
         didsee(&args)
     };
-    let o = train("2", false);
+    let o = train("2", &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     // A second start without --resume refuses to mix two runs in one folder.
-    let again = train("3", false);
+    let again = train("3", &[]);
     assert!(!again.status.success());
     assert!(String::from_utf8_lossy(&again.stderr).contains("--resume"));
     // Resumed past two more checkpoints, so pruning deletes the one it started from (the
     // later checkpoints must still get their VAE and configs).
-    let o = train("7", true);
+    let o = train("7", &["--resume"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stdout).contains("resuming at step 2"));
     assert!(!run.join("checkpoint-0000002").exists());
@@ -182,31 +180,19 @@ fn synth_train_vae_init_train_and_resume_make_a_servable_model() {
     assert_eq!(m.config.palette.len(), 4);
 
     // On to step 9 with the object RMSE term and three checkpoints kept: 7 (the last one of
-    // the run above, which kept two) and the new 8 and 9.
-    let o = didsee(&[
-        "train",
-        "--data",
-        p(&data),
-        "--init",
-        p(&init),
-        "--out",
-        p(&run),
-        "--steps",
+    // the run above, which kept two), 8 and 9 (the last step always writes one).
+    let o = train(
         "9",
-        "--batch",
-        "1",
-        "--crop",
-        "64x64",
-        "--checkpoint-every",
-        "1",
-        "--keep-checkpoints",
-        "3",
-        "--object-rmse-weight",
-        "0.5",
-        "--object-crops",
-        "1",
-        "--resume",
-    ]);
+        &[
+            "--keep-checkpoints",
+            "3",
+            "--object-rmse-weight",
+            "0.5",
+            "--object-crops",
+            "1",
+            "--resume",
+        ],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let mut kept: Vec<String> = std::fs::read_dir(&run)
         .unwrap()
