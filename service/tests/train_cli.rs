@@ -223,31 +223,24 @@ fn synth_train_vae_init_train_and_resume_make_a_servable_model() {
     assert!(with_objects > 0, "{log:?}");
 
     // Bad input names the flag.
-    let bad = didsee(&[
-        "train",
-        "--data",
-        p(&data),
-        "--init",
-        p(&init),
-        "--out",
-        p(&t.join("x")),
-        "--crop",
-        "60x64",
-    ]);
-    assert!(!bad.status.success());
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("--crop 60x64"));
-    let bad = didsee(&[
-        "train",
-        "--data",
-        p(&data),
-        "--init",
-        p(&init),
-        "--out",
-        p(&t.join("x")),
-        "--object-rmse-weight=-1",
-    ]);
-    assert!(!bad.status.success());
-    let err = String::from_utf8_lossy(&bad.stderr);
+    let refused = |flag: &str, value: &str| {
+        let x = t.join("x");
+        let bad = didsee(&[
+            "train",
+            "--data",
+            p(&data),
+            "--init",
+            p(&init),
+            "--out",
+            p(&x),
+            &format!("{flag}={value}"),
+        ]);
+        assert!(!bad.status.success(), "{flag}={value} was accepted");
+        String::from_utf8_lossy(&bad.stderr).into_owned()
+    };
+    let err = refused("--crop", "60x64");
+    assert!(err.contains("--crop 60x64"), "{err}");
+    let err = refused("--object-rmse-weight", "-1");
     assert!(
         err.contains("--object-rmse-weight") && err.contains("0 or more"),
         "{err}"
