@@ -15,11 +15,12 @@ use iceoryx2::request_mut::RequestMut;
 use iceoryx2::response::Response;
 use tracing::debug;
 
-use crate::frame::{Completed, DaemonStatus, Frame};
-use crate::transport::{
+use crate::frame::{Completed, Frame};
+use crate::ClientError;
+use didsee_proto::transport::{
     cleanup_dead_daemon, node, service_name, EventService, Ipc, RequestResponse,
 };
-use crate::ClientError;
+use didsee_proto::DaemonStatus;
 
 type Port = RrClient<Ipc, [u8], RequestHeader, [u8], ResponseHeader>;
 type Request = RequestMut<Ipc, [u8], RequestHeader, [u8], ResponseHeader>;

@@ -1,5 +1,6 @@
 use std::time::Duration;
 
+use didsee_proto::transport::TransportError;
 use didsee_proto::Status;
 
 /// Everything a client call can fail with.
@@ -33,6 +34,15 @@ impl ClientError {
         Self::Transport {
             what,
             detail: format!("{e:?}"),
+        }
+    }
+}
+
+impl From<TransportError> for ClientError {
+    fn from(e: TransportError) -> Self {
+        match e {
+            TransportError::InvalidServiceName { .. } => Self::InvalidFrame(e.to_string()),
+            TransportError::Iceoryx2 { what, detail } => Self::Transport { what, detail },
         }
     }
 }

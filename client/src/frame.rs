@@ -7,7 +7,6 @@ use didsee_proto::{
     ColorEncoding, DepthEncoding, DepthRange, DepthRangePreset, RequestFlags, RequestHeader,
     RequestLayout, ResponseView, StageTimingsUs,
 };
-use serde::{Deserialize, Serialize};
 
 use crate::ClientError;
 
@@ -257,24 +256,4 @@ impl Completed {
             capture_time_ns: h.capture_time_ns,
         }
     }
-}
-
-/// What `didsee status` reports: the JSON payload of a status response.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct DaemonStatus {
-    pub protocol_version: u16,
-    pub pid: u32,
-    pub backend: String,
-    pub service: String,
-    pub uptime_s: f64,
-    pub max_clients: usize,
-    pub connected_clients: usize,
-    pub requests_served: u64,
-    pub requests_rejected: u64,
-    /// Requests dropped because their client had gone before they ran.
-    pub requests_dropped: u64,
-    /// Streaming mode: topic, frames completed, frames dropped (newest frame won).
-    pub stream_topic: Option<String>,
-    pub stream_frames_completed: u64,
-    pub stream_frames_dropped: u64,
 }

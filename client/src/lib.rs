@@ -20,10 +20,10 @@ mod client;
 mod error;
 mod frame;
 pub mod stream;
-pub mod transport;
 
 pub use client::{Answer, Client, ClientOptions, FrameLoan, Pending, RawLoan};
 pub use didsee_proto as proto;
+pub use didsee_proto::DaemonStatus;
 pub use error::ClientError;
-pub use frame::{Completed, DaemonStatus, DepthInput, Frame};
+pub use frame::{Completed, DepthInput, Frame};
 pub use stream::{CompletedFrame, CompletedSubscriber, FramePublisher};

@@ -12,8 +12,8 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 
 use crate::frame::{Completed, Frame};
-use crate::transport::{Ipc, StreamServices};
 use crate::ClientError;
+use didsee_proto::transport::{Ipc, StreamServices};
 
 /// Publishes camera frames on a topic the daemon (`didsee serve --stream TOPIC`) completes.
 pub struct FramePublisher {

@@ -263,7 +263,7 @@ mod tests {
     use candle_core::{DType, Device};
     use std::collections::HashMap;
 
-    /// model.md's toy: identity projections, 1 head, C = 2, N = 2.
+    /// A hand-computed toy: identity projections, 1 head, C = 2, N = 2, batch [depth; semantic].
     #[test]
     fn cross_task_attention_matches_the_toy_numbers() {
         let dev = Device::Cpu;

@@ -1,10 +1,10 @@
 //! CPU inference kernels for the small-channel layers candle 0.11 handles slowly.
 //!
-//! candle's CPU convolution is im2col + gemm with a single-threaded layout copy: at 8-32
-//! channels and full image resolution it reaches 2-3 GFLOP/s, and its GroupNorm makes five
-//! passes over memory. The embedded model's VAE spends almost all its time in exactly those
-//! layers, so they get direct kernels here. They are forward-only: [`crate::layers`] uses them
-//! when no gradient is being recorded and falls back to candle's differentiable ops otherwise.
+//! candle's CPU convolution is im2col + gemm with a single-threaded layout copy, slow at 8-32
+//! channels and full image resolution, and its GroupNorm makes five passes over memory. The
+//! embedded model's VAE spends almost all its time in exactly those layers, so they get direct
+//! kernels here. They are forward-only: [`crate::layers`] uses them when no gradient is being
+//! recorded and falls back to candle's differentiable ops otherwise.
 
 use rayon::prelude::*;
 
@@ -160,7 +160,7 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
 /// output afterwards. With `ones_row` a last row of ones lets the gemm add the bias (the
 /// weight's last column), which saves a broadcast add and its thread barrier per layer. Each
 /// row is built from whole row copies of zero-padded planes (candle's im2col moves one
-/// element at a time with bounds checks: about 17% of a 320x240 request in `perf`).
+/// element at a time with bounds checks).
 pub fn im2col(x: &[f32], s: ConvShape, ones_row: bool) -> Vec<f32> {
     let (ho, wo) = s.out_size();
     let (k, st, p) = (s.kernel, s.stride, s.padding);
@@ -225,7 +225,7 @@ fn erf(x: f32) -> f32 {
 /// ln2 / 2, e^r by its degree-6 Taylor polynomial, 2^n built in the exponent bits. Relative
 /// error below 4e-7 (a few ulp) against libm's expf on [-87, 88] (tested); the argument is
 /// clamped there (e^-87 is about 1.6e-38, the smallest normal range), NaN stays NaN.
-/// libm's expf was 7-10% of a 320x240 request in `perf` (SiLU after every GroupNorm, GELU).
+/// It replaces libm's expf, which SiLU (after every GroupNorm) and GELU call per element.
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
     const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
@@ -244,8 +244,8 @@ pub fn exp(x: f32) -> f32 {
 
 /// Softmax of `scale * row` over every row of `row_len` values of `x`: one pass for the
 /// maximum, one for the exponentials and their sum, one to normalise, per parallel task.
-/// candle's softmax calls libm's expf per element (7% of a 320x240 request in `perf`), and
-/// the attention scale is a separate op in front of it.
+/// candle's softmax calls libm's expf per element, and the attention scale is a separate op
+/// in front of it.
 /// `row_len` must be positive and divide `x.len()`.
 pub fn softmax_rows(x: &[f32], row_len: usize, scale: f32) -> Vec<f32> {
     debug_assert!(row_len > 0 && x.len().is_multiple_of(row_len));

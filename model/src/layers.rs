@@ -10,7 +10,8 @@
 //! - LayerNorm: candle's fused kernel, softmax (CPU f32): this project's
 //!   ([`kernels::softmax_rows`]), when no tensor in the op tracks a gradient;
 //!   differentiable formulations when one does, because the fused ones record NO backward and a
-//!   model using them trains silently wrong (`../shared/notes/candle.md`).
+//!   model using them trains silently wrong (in a full SD2 UNet forward and backward, 160 of 686
+//!   parameters got no gradient, without an error).
 
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::{Conv2dConfig, VarBuilder};
@@ -56,12 +57,10 @@ impl Conv2d {
             .iter()
             .all(|t| matches!(t.device(), Device::Cpu) && t.dtype() == DType::F32);
         let training = x.track_op() || self.weight.track_op();
-        // Measured on 2 cores: in inference the direct kernel wins on long rows with few input
-        // channels (full-resolution VAE layers, 2-3x) and im2col + gemm elsewhere (with
-        // candle's im2col the small UNet took 185-220 ms, with this one 120 ms, both while a
-        // training job shared the cores); candle's
-        // convolution backward (conv_transpose + a vec_dot convolution) is slower than the
-        // direct gradients at every size up to 32 input channels.
+        // In inference the direct kernel wins on long rows with few input channels
+        // (full-resolution VAE layers) and im2col + gemm elsewhere; candle's convolution
+        // backward (conv_transpose + a vec_dot convolution) is slower than the direct
+        // gradients at every size up to 32 input channels (docs/measurements.md).
         let taps = cin * kh * kw;
         let direct = cpu_f32
             && kh == kw

@@ -1,8 +1,8 @@
 //! The noise schedule: scaled-linear betas, optional zero-terminal-SNR rescale (Lin et al.),
 //! timestep selection, v-prediction relations and the DDIM step.
 //!
-//! Everything is float64: the tables in model.md are float64 and the rescale subtracts nearly
-//! equal numbers at the end of the schedule.
+//! Everything is float64: the reference alpha_bar tables are float64 and the rescale subtracts
+//! nearly equal numbers at the end of the schedule.
 
 use crate::config::SchedulerConfig;
 use crate::error::{ModelError, Result};

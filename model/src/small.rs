@@ -2,10 +2,10 @@
 //! architecture as SD2-DidSee (12-channel UNet with task switcher and cross-task attention,
 //! AutoencoderKL, zero-SNR v-prediction), at a size a 2-core CPU serves at 320x240.
 //!
-//! The sizes come from the 250 ms budget at 320x240 on 2 cores (measured with `didsee bench
-//! model`): attention runs at 1/16 and 1/32 of the image only (at 1/8, 1280 tokens and 2560
-//! cross-task keys, it cost more than the rest of the UNet together), and the VAE's
-//! full-resolution level has 4 channels (the VAE at [8, 16, 32, 32] took 60% of a request).
+//! The sizes come from the latency budget at 320x240 on 2 cores (`didsee bench model`;
+//! docs/measurements.md): attention runs at 1/16 and 1/32 of the image only (at 1/8, with
+//! 1280 tokens and 2560 cross-task keys, it cost more than the rest of the UNet together), and
+//! the VAE's full-resolution level has 4 channels (wider, it dominated a request).
 
 use std::path::Path;
 

@@ -4,6 +4,7 @@ use crate::header::{
     ColorEncoding, DepthEncoding, RequestFlags, RequestHeader, RequestKind, Status, MAGIC,
     PROTOCOL_VERSION,
 };
+use crate::intrinsics::Intrinsics;
 use crate::layout::RequestLayout;
 use crate::range::{DepthRange, DepthRangePreset};
 
@@ -38,15 +39,6 @@ impl ProtocolError {
             message: message.into(),
         }
     }
-}
-
-/// Pinhole intrinsics in pixels.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Intrinsics {
-    pub fx: f32,
-    pub fy: f32,
-    pub cx: f32,
-    pub cy: f32,
 }
 
 /// A request whose header is consistent with its payload.

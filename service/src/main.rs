@@ -1,6 +1,7 @@
 //! `didsee`: the daemon and its command-line clients.
 
 mod cli;
+mod daemon;
 mod tuning;
 
 use std::process::ExitCode;

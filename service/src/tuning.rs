@@ -2,23 +2,22 @@
 //!
 //! - **The glibc heap.** glibc hands every freed buffer over its mmap threshold back to the
 //!   kernel, so each intermediate tensor of a request is fresh memory that is page-faulted in
-//!   and zeroed again: `perf stat` of `didsee bench model` counted ~170 000 page faults for 9
-//!   requests, against ~12 000 with [`MALLOC_TUNABLES`]. glibc reads `GLIBC_TUNABLES` only at
-//!   start.
+//!   and zeroed again; with [`MALLOC_TUNABLES`] the heap keeps them for reuse. glibc reads
+//!   `GLIBC_TUNABLES` only at start.
 //! - **candle's element-wise thread pool.** Its workers spin 25 000 rounds after each
 //!   operation before they sleep. On a 2-core machine, with gemm's two threads also there,
-//!   that spinning takes a core from the thread that has the next operation to run; without
-//!   it a 320x240 request took about 10 % less (README, "Measured"). candle reads
-//!   `CANDLE_BARRIER_POOL_SPIN_LIMIT` when the pool starts.
+//!   that spinning takes a core from the thread that has the next operation to run. candle
+//!   reads `CANDLE_BARRIER_POOL_SPIN_LIMIT` when the pool starts.
+//!
+//! docs/measurements.md has the runs that measured both settings.
 //!
 //! Re-executing (same pid, so supervisors and signals are unaffected) avoids an `unsafe` call
 //! to `mallopt`. A variable the user set is kept as it is.
 
 /// Buffers up to 32 MiB come from the heap (glibc before 2.35 refuses a larger mmap
 /// threshold, and then setting the trim threshold would pin the threshold at 128 KiB); the
-/// heap is trimmed only past 1 GiB free. A 320x240 request with the embedded model faults
-/// in as few pages with this as with a 256 MiB threshold (README), so none of its tensors is
-/// that large.
+/// heap is trimmed only past 1 GiB free. No tensor of a 320x240 request with the embedded
+/// model is larger than 32 MiB (docs/measurements.md, "The glibc heap").
 pub const MALLOC_TUNABLES: &str =
     "glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=1073741824";
 

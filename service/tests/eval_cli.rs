@@ -3,7 +3,7 @@
 use std::path::Path;
 use std::process::Command;
 
-use didsee_service::eval::fixture;
+use didsee_lab::data::fixture;
 
 fn didsee(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_didsee"))
@@ -55,15 +55,16 @@ fn transcg_eval_writes_every_report_file() {
     assert_eq!(csv.lines().count(), 1 + 3 * 3 * 2);
     let vis: Vec<_> = std::fs::read_dir(out.path().join("vis")).unwrap().collect();
     assert_eq!(vis.len(), 2 * 2, "two samples x two backends");
-    let img = image::open(out.path().join("vis/0000_scene1-0-d435_fill.png")).unwrap();
+    let (width, height, _) =
+        didsee_lab::io::read::rgb8(&out.path().join("vis/0000_scene1-0-d435_fill.png")).unwrap();
     // Five 320-pixel panels with 2-pixel gaps, colour bars below.
-    assert_eq!(img.width(), 5 * 320 + 4 * 2);
-    assert!(img.height() > 240);
+    assert_eq!(width, 5 * 320 + 4 * 2);
+    assert!(height > 240);
 }
 
 #[test]
 fn every_layout_evaluates() {
-    type Writer = fn(&Path) -> Result<(), didsee_service::eval::EvalError>;
+    type Writer = fn(&Path) -> Result<(), didsee_lab::LabError>;
     let layouts: [(&str, Writer); 3] = [
         ("clearpose", fixture::clearpose),
         ("dreds", fixture::dreds),

@@ -4,11 +4,10 @@ use std::time::Duration;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use didsee_client::{Client, ClientOptions, Completed, Frame};
+use didsee_lab::io::preview::{depth_color_image, finite_range};
+use didsee_lab::io::read::{depth_file, rgb8, DepthFile};
+use didsee_lab::io::write;
 use didsee_proto::{DepthRange, DepthRangePreset, DEFAULT_SERVICE};
-use didsee_service::output::{
-    depth_color_image, finite_range, read_depth, read_rgb, write_depth_npy, write_depth_png_mm,
-    write_ply, write_rgb_png, DepthFile,
-};
 use serde_json::json;
 
 #[derive(Args, Debug)]
@@ -55,8 +54,9 @@ fn parse_floats<const N: usize>(flag: &str, s: &str) -> Result<[f32; N]> {
 }
 
 pub fn run(a: CompleteArgs) -> Result<()> {
-    let (w, h, rgb) = read_rgb(&a.rgb)?;
-    let (dw, dh, depth) = read_depth(&a.depth)?;
+    let (w, h, rgb) = rgb8(&a.rgb).context("--rgb")?;
+    let (dw, dh, depth) = depth_file(&a.depth).context("--depth")?;
+    let (w, h, dw, dh) = (w as u32, h as u32, dw as u32, dh as u32);
     if (dw, dh) != (w, h) {
         bail!(
             "--depth is {dw}x{dh} but --rgb is {w}x{h}: depth must be aligned to the colour image"
@@ -104,23 +104,23 @@ pub fn run(a: CompleteArgs) -> Result<()> {
 /// Writes depth.png (mm), depth.npy (m), depth_color.png, points.ply, summary.json.
 pub fn write_outputs(out: &Path, done: &Completed, rgb: &[u8]) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let (w, h) = (done.width, done.height);
-    write_depth_png_mm(&out.join("depth.png"), &done.depth_m, w, h)?;
-    write_depth_npy(&out.join("depth.npy"), &done.depth_m, w, h)?;
+    let (w, h) = (done.width as usize, done.height as usize);
+    write::depth_png_mm(&out.join("depth.png"), &done.depth_m, w, h)?;
+    write::depth_npy(&out.join("depth.npy"), &done.depth_m, w, h)?;
     let (lo, hi) = done
         .range
         .map(|r| (r.min_m, r.max_m))
         .or_else(|| finite_range(&done.depth_m))
         .unwrap_or((0.0, 1.0));
-    write_rgb_png(
+    write::rgb8(
         &out.join("depth_color.png"),
-        depth_color_image(&done.depth_m, w, h, lo, hi),
         w,
         h,
+        depth_color_image(&done.depth_m, lo, hi),
     )?;
     let mut points = None;
     if let Some(p) = &done.points_m {
-        points = Some(write_ply(&out.join("points.ply"), p, rgb)?);
+        points = Some(write::ply(&out.join("points.ply"), p, rgb)?);
     }
     let summary = json!({
         "request_id": done.request_id,

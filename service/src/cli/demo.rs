@@ -1,20 +1,20 @@
 //! `didsee demo`: the whole product in one command.
 
-use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::Command;
+use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
-use didsee_service::output::{read_depth, write_depth_png_mm, write_rgb_png, DepthFile};
-use didsee_service::sample::{tabletop, SampleFrame};
+use didsee_lab::io::read::{depth_file, DepthFile};
+use didsee_lab::io::write;
+use didsee_lab::synth::demo::{tabletop, SampleFrame};
 
 use super::DaemonChild;
 
 /// How far raw and completed depth are from the sample's ground truth, in millimetres, over
 /// all pixels and over the transparent / specular objects.
 fn report_against_ground_truth(result: &Path, s: &SampleFrame) -> Result<()> {
-    let (_, _, completed) = read_depth(&result.join("depth.npy"))?;
+    let (_, _, completed) = depth_file(&result.join("depth.npy"))?;
     let DepthFile::F32Metres(done) = completed else {
         bail!("depth.npy is not float32 metres");
     };
@@ -47,38 +47,16 @@ pub fn run(out: &Path, backend: &str) -> Result<()> {
     let s = tabletop(320, 240);
     let rgb_path = input.join("rgb.png");
     let depth_path = input.join("depth_raw_mm.png");
-    write_rgb_png(&rgb_path, s.rgb.clone(), s.width, s.height)?;
+    let (w, h) = (s.width as usize, s.height as usize);
+    write::rgb8(&rgb_path, w, h, s.rgb.clone())?;
     let raw_m: Vec<f32> = s.raw_depth_mm.iter().map(|&d| d as f32 / 1000.0).collect();
-    write_depth_png_mm(&depth_path, &raw_m, s.width, s.height)?;
-    write_depth_png_mm(
-        &input.join("depth_gt_mm.png"),
-        &s.gt_depth_m,
-        s.width,
-        s.height,
-    )?;
+    write::depth_png_mm(&depth_path, &raw_m, w, h)?;
+    write::depth_png_mm(&input.join("depth_gt_mm.png"), &s.gt_depth_m, w, h)?;
 
     let service = format!("didsee/demo-{}", std::process::id());
     println!("starting daemon (backend {backend}) on service '{service}'");
-    let mut daemon = DaemonChild(
-        Command::new(&exe)
-            .args(["serve", "--backend", backend, "--service", &service])
-            .stdout(Stdio::piped())
-            .spawn()
-            .context("starting the daemon")?,
-    );
-    let stdout = daemon.0.stdout.take().context("daemon stdout")?;
-    let mut lines = BufReader::new(stdout).lines();
-    let t = Instant::now();
-    loop {
-        match lines.next() {
-            Some(Ok(l)) if l.contains("ready") => break,
-            Some(Ok(_)) => {}
-            _ => bail!("the daemon exited before it was ready (see its log above)"),
-        }
-        if t.elapsed() > Duration::from_secs(60) {
-            bail!("the daemon was not ready within 60 s");
-        }
-    }
+    let args = ["--backend", backend, "--service", &service].map(String::from);
+    let _daemon = DaemonChild::start(&args, None, Duration::from_secs(60))?;
     let [fx, fy, cx, cy] = s.intrinsics;
     let k = format!("{fx},{fy},{cx},{cy}");
     let result = out.join("completed");

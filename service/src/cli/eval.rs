@@ -5,11 +5,12 @@ use std::time::Duration;
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Args;
+use didsee_lab::data::{open, OpenOptions};
+use didsee_lab::eval::metrics::EmptyMask;
+use didsee_lab::eval::predict::{self, Predictor};
+use didsee_lab::eval::report;
+use didsee_lab::eval::run::{evaluate, Protocol, RunOptions};
 use didsee_proto::DepthRange;
-use didsee_service::eval::metrics::EmptyMask;
-use didsee_service::eval::predict::{self, Predictor};
-use didsee_service::eval::run::{evaluate, Protocol, RunOptions};
-use didsee_service::eval::{open, report, OpenOptions};
 use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Args, Debug)]
@@ -210,7 +211,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     result.root = a.root.clone();
     report::write_all(&result, &a.out)?;
     for m in &result.methods {
-        let line = |mean: Option<didsee_service::eval::metrics::DepthMetrics>| {
+        let line = |mean: Option<didsee_lab::eval::metrics::DepthMetrics>| {
             mean.map_or("-".to_string(), |d| {
                 format!(
                     "RMSE {:.3} m, REL {:.3}, d1.05 {:.1} %",
@@ -237,7 +238,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
 
 /// `didsee eval-examples --out DIR`.
 pub fn write_examples(out: &std::path::Path) -> Result<()> {
-    use didsee_service::eval::fixture;
+    use didsee_lab::data::fixture;
     fixture::transcg(&out.join("transcg"))?;
     fixture::clearpose(&out.join("clearpose"))?;
     fixture::dreds(&out.join("dreds"))?;

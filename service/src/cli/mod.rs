@@ -1,8 +1,8 @@
 //! Command-line surface: one module per subcommand.
 
 mod bench;
-mod bench_model;
 mod complete;
+mod daemon_child;
 mod demo;
 mod eval;
 mod init;
@@ -16,6 +16,8 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use didsee_proto::DEFAULT_SERVICE;
+
+pub(crate) use daemon_child::DaemonChild;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -56,9 +58,9 @@ enum Command {
     Synth(synth::SynthArgs),
     /// Train a DidSee UNet with the paper's recipe (t = T-1, one step, x0 = -v, frozen VAE,
     /// L1 depth + 0.1 x L1 semantic, AdamW); checkpoints in the diffusers layout, --resume.
-    Train(Box<train::unet::TrainArgs>),
+    Train(Box<train::TrainArgs>),
     /// Train the small autoencoder of the embedded model on RGB, depth and palette images.
-    TrainVae(Box<train::vae::TrainVaeArgs>),
+    TrainVae(Box<train::TrainVaeArgs>),
     /// Write the embedded model's starting folder: a trained small VAE and a fresh UNet.
     InitSmall(train::InitSmallArgs),
     /// Turn a stock SD2 folder into a DidSee-shaped one (12-channel conv_in, task switcher,
@@ -77,17 +79,6 @@ enum Command {
         #[arg(long, default_value = "didsee")]
         backend: String,
     },
-}
-
-/// A child `didsee serve` that gets SIGTERM (a clean shutdown) on every exit path.
-pub(crate) struct DaemonChild(pub std::process::Child);
-
-impl Drop for DaemonChild {
-    fn drop(&mut self) {
-        let pid = nix::unistd::Pid::from_raw(self.0.id() as i32);
-        let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
-        let _ = self.0.wait();
-    }
 }
 
 pub fn run(cli: Cli) -> Result<()> {

@@ -1,10 +1,10 @@
 use std::path::PathBuf;
 
+use crate::daemon::{serve, DaemonConfig};
 use anyhow::{anyhow, Result};
 use clap::Args;
+use didsee_backends::{build, BackendSpec};
 use didsee_proto::DEFAULT_SERVICE;
-use didsee_service::backend::{build, BackendSpec};
-use didsee_service::daemon::{serve, DaemonConfig};
 
 /// Which backend to run and its options (shared by `serve` and `bench model`).
 #[derive(Args, Debug, Clone)]

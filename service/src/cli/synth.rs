@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use didsee_service::synth::{generate, SynthConfig};
+use didsee_lab::synth::{generate, SynthConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Args, Debug)]

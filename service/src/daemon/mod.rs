@@ -12,25 +12,41 @@ pub mod shm;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use didsee_client::transport::{open_stream, service_name, Ipc, RequestResponse};
-use didsee_client::DaemonStatus;
-use didsee_proto::{
-    Limits, RequestHeader, ResponseHeader, ResponseLayout, ServiceNames, PROTOCOL_VERSION,
-};
+use didsee_proto::transport::{Ipc, RequestResponse};
+use didsee_proto::DaemonStatus;
+use didsee_proto::{Limits, RequestHeader, ResponseHeader, PROTOCOL_VERSION};
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::identifiers::UniqueClientId;
-use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::server::Server;
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use tracing::{debug, info, info_span, warn};
 
-use crate::backend::Backend;
+use didsee_backends::Backend;
+use ports::{Ports, Stream};
 use queue::FairQueue;
 use respond::{handle, prepare, run_batch, Outcome, Prepared, Scratch};
+
+/// Loans `outcome.payload_len()` bytes from `$port` (an active request or the stream's
+/// publisher: the same calls, no common trait), writes the outcome into them and sends.
+macro_rules! publish {
+    ($port:expr, $outcome:expr, $scratch:expr) => {
+        $port
+            .loan_slice_uninit($outcome.payload_len())
+            .map_err(|e| format!("loan: {e:?}"))
+            .and_then(|mut out| {
+                $outcome.write($scratch, out.payload_mut());
+                $outcome.finish_timings();
+                *out.user_header_mut() = $outcome.header;
+                // SAFETY: `Outcome::write` initialised every byte of the payload.
+                let out = unsafe { out.assume_init() };
+                out.send().map(|_| ()).map_err(|e| format!("send: {e:?}"))
+            })
+    };
+}
+
+mod ports;
 
 type Request = ActiveRequest<Ipc, [u8], RequestHeader, [u8], ResponseHeader>;
 
@@ -76,30 +92,26 @@ pub enum DaemonError {
     #[error("iceoryx2 {what}: {detail}")]
     Iceoryx { what: &'static str, detail: String },
     #[error("{0}")]
-    Client(#[from] didsee_client::ClientError),
+    Transport(#[from] didsee_proto::transport::TransportError),
 }
 
-fn ice(what: &'static str) -> impl Fn(&dyn core::fmt::Debug) -> DaemonError {
-    move |e| DaemonError::Iceoryx {
-        what,
-        detail: format!("{e:?}"),
+/// Names the iceoryx2 call that failed.
+trait IceResult<T> {
+    fn ice(self, what: &'static str) -> Result<T, DaemonError>;
+}
+
+impl<T, E: core::fmt::Debug> IceResult<T> for Result<T, E> {
+    fn ice(self, what: &'static str) -> Result<T, DaemonError> {
+        self.map_err(|e| DaemonError::Iceoryx {
+            what,
+            detail: format!("{e:?}"),
+        })
     }
 }
 
 struct Queued {
     request: Request,
     received_at: Instant,
-}
-
-/// Streaming mode ports.
-struct Stream {
-    topic: String,
-    frames: Subscriber<Ipc, [u8], RequestHeader>,
-    completed: Publisher<Ipc, [u8], ResponseHeader>,
-    completed_ready: Notifier<Ipc>,
-    last_seq: Option<u64>,
-    frames_completed: u64,
-    frames_dropped: u64,
 }
 
 struct Counters {
@@ -122,131 +134,28 @@ pub fn serve(
         "shared memory ok"
     );
 
-    let node_name = NodeName::new("didsee-daemon").map_err(|e| ice("node name")(&e))?;
-    let node = NodeBuilder::new()
-        .name(&node_name)
-        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
-        .create::<Ipc>()
-        .map_err(|e| ice("node")(&e))?;
-    // A daemon that crashed leaves its server registered: clean before claiming the name.
-    node.try_cleanup_dead_nodes();
-
-    let names = ServiceNames::new(&config.service);
-    let max_clients = config.max_clients.max(1);
-    let service = node
-        .service_builder(&service_name(&names.request_response)?)
-        .request_response::<[u8], [u8]>()
-        .request_user_header::<RequestHeader>()
-        .response_user_header::<ResponseHeader>()
-        .max_servers(1)
-        .max_clients(max_clients)
-        .max_nodes(max_clients + 4)
-        .max_active_requests_per_client(2)
-        .max_loaned_requests(2)
-        .max_response_buffer_size(2)
-        .max_borrowed_responses_per_pending_response(1)
-        .open_or_create()
-        .map_err(|e| match format!("{e:?}") {
-            d if d.contains("Incompatible") || d.contains("DoesNotSupport") => {
-                DaemonError::AlreadyRunning {
-                    service: config.service.clone(),
-                    detail: d,
-                }
-            }
-            d => DaemonError::Iceoryx {
-                what: "request-response service",
-                detail: d,
-            },
-        })?;
-    let server: Server<Ipc, [u8], RequestHeader, [u8], ResponseHeader> = service
-        .server_builder()
-        .initial_max_slice_len(ResponseLayout::largest(640, 480).total_len)
-        .allocation_strategy(AllocationStrategy::PowerOfTwo)
-        .max_loaned_responses_per_request(1)
-        .create()
-        .map_err(|e| match format!("{e:?}") {
-            d if d.contains("ExceedsMaxSupportedServers") => DaemonError::AlreadyRunning {
-                service: config.service.clone(),
-                detail: d,
-            },
-            d => DaemonError::Iceoryx {
-                what: "server port",
-                detail: d,
-            },
-        })?;
-    let event = |name: &str, notifiers: usize, listeners: usize| {
-        node.service_builder(&service_name(name)?)
-            .event()
-            .max_notifiers(notifiers)
-            .max_listeners(listeners)
-            .max_nodes(max_clients + 4)
-            .open_or_create()
-            .map_err(|e| ice("event service")(&e))
-    };
-    let wake_service = event(&names.server_wake, max_clients + 2, 2)?;
-    let reply_service = event(&names.client_wake, 2, max_clients + 2)?;
-    let wake = wake_service
-        .listener_builder()
-        .create()
-        .map_err(|e| ice("wake listener")(&e))?;
-    let reply = reply_service
-        .notifier_builder()
-        .create()
-        .map_err(|e| ice("reply notifier")(&e))?;
-
-    let stream_services = match &config.stream_topic {
-        Some(topic) => Some((topic.clone(), open_stream(&node, topic)?)),
-        None => None,
-    };
-    let mut stream = None;
-    let mut frames_ready: Option<Listener<Ipc>> = None;
-    if let Some((topic, (frames, ready, completed, completed_ready))) = &stream_services {
-        stream = Some(Stream {
-            topic: topic.clone(),
-            frames: frames
-                .subscriber_builder()
-                .buffer_size(1)
-                .create()
-                .map_err(|e| ice("frame subscriber")(&e))?,
-            completed: completed
-                .publisher_builder()
-                .initial_max_slice_len(ResponseLayout::largest(640, 480).total_len)
-                .allocation_strategy(AllocationStrategy::PowerOfTwo)
-                .max_loaned_samples(1)
-                .create()
-                .map_err(|e| ice("completed publisher")(&e))?,
-            completed_ready: completed_ready
-                .notifier_builder()
-                .create()
-                .map_err(|e| ice("completed notifier")(&e))?,
-            last_seq: None,
-            frames_completed: 0,
-            frames_dropped: 0,
-        });
-        frames_ready = Some(
-            ready
-                .listener_builder()
-                .create()
-                .map_err(|e| ice("frame listener")(&e))?,
-        );
-    }
+    let Ports {
+        node,
+        service,
+        server,
+        wake,
+        reply,
+        mut stream,
+        frames_ready,
+        max_clients,
+        ..
+    } = Ports::open(&config)?;
 
     let waitset = WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<Ipc>()
-        .map_err(|e| ice("waitset")(&e))?;
-    let _wake_guard = waitset
-        .attach_notification(&wake)
-        .map_err(|e| ice("waitset attach")(&e))?;
+        .ice("waitset")?;
+    let _wake_guard = waitset.attach_notification(&wake).ice("waitset attach")?;
     let _tick_guard = waitset
         .attach_interval(config.housekeeping)
-        .map_err(|e| ice("waitset interval")(&e))?;
+        .ice("waitset interval")?;
     let _frames_guard = match &frames_ready {
-        Some(l) => Some(
-            waitset
-                .attach_notification(l)
-                .map_err(|e| ice("waitset attach")(&e))?,
-        ),
+        Some(l) => Some(waitset.attach_notification(l).ice("waitset attach")?),
         None => None,
     };
 
@@ -291,7 +200,7 @@ pub fn serve(
         match woke {
             Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => break,
             Ok(_) => {}
-            Err(e) => return Err(ice("waitset wait")(&e)),
+            Err(e) => return Err(e).ice("waitset wait"),
         }
         // Consume the notifications so the WaitSet does not wake again for them.
         let _ = wake.try_wait(|_| {});
@@ -302,17 +211,7 @@ pub fn serve(
         // freed; its queued requests go before new ones are drained into the queue.
         if last_housekeeping.elapsed() >= config.housekeeping {
             last_housekeeping = Instant::now();
-            node.try_cleanup_dead_nodes();
-            let mut gone = Vec::new();
-            queue.retain_or_take(|q| client_alive(&service, &q.request), &mut gone);
-            if !gone.is_empty() {
-                counters.dropped += gone.len() as u64;
-                info!(
-                    gone = gone.len(),
-                    "dropped queued requests of clients that disconnected"
-                );
-                gone.into_iter().for_each(|q| retire(&service, q.request));
-            }
+            housekeeping(&node, &service, &mut queue, &mut counters);
         }
         drain(&server, &mut queue);
         busy = false;
@@ -356,6 +255,26 @@ pub fn serve(
     }
     info!(served = counters.served, "shutting down");
     Ok(())
+}
+
+/// Frees the slots of dead clients and drops their queued requests without running them.
+fn housekeeping(
+    node: &Node<Ipc>,
+    service: &RequestResponse,
+    queue: &mut FairQueue<Queued>,
+    counters: &mut Counters,
+) {
+    node.try_cleanup_dead_nodes();
+    let mut gone = Vec::new();
+    queue.retain_or_take(|q| client_alive(service, &q.request), &mut gone);
+    if !gone.is_empty() {
+        counters.dropped += gone.len() as u64;
+        info!(
+            gone = gone.len(),
+            "dropped queued requests of clients that disconnected"
+        );
+        gone.into_iter().for_each(|q| retire(service, q.request));
+    }
 }
 
 /// Requests with the same key can share one backend call.
@@ -518,15 +437,7 @@ fn retire(service: &RequestResponse, request: Request) {
 }
 
 fn respond_to(request: &Request, mut outcome: Outcome, scratch: &Scratch) -> Result<(), String> {
-    let mut response = request
-        .loan_slice_uninit(outcome.payload_len())
-        .map_err(|e| format!("loan: {e:?}"))?;
-    outcome.write(scratch, response.payload_mut());
-    outcome.finish_timings();
-    *response.user_header_mut() = outcome.header;
-    // SAFETY: `Outcome::write` initialised every byte of the payload.
-    let response = unsafe { response.assume_init() };
-    response.send().map_err(|e| format!("send: {e:?}"))
+    publish!(request, outcome, scratch)
 }
 
 /// Wakes only the listener the asking client named in its header.
@@ -585,18 +496,7 @@ fn stream_once(
         Vec::new,
     );
     drop(sample);
-    let published = s
-        .completed
-        .loan_slice_uninit(outcome.payload_len())
-        .map_err(|e| format!("loan: {e:?}"))
-        .and_then(|mut out| {
-            outcome.write(scratch, out.payload_mut());
-            outcome.finish_timings();
-            *out.user_header_mut() = outcome.header;
-            // SAFETY: `Outcome::write` initialised every byte of the payload.
-            let out = unsafe { out.assume_init() };
-            out.send().map_err(|e| format!("send: {e:?}"))
-        });
+    let published = publish!(s.completed, outcome, scratch);
     match published {
         Ok(_) => {
             s.frames_completed += 1;

@@ -10,9 +10,8 @@ use didsee_proto::{
 };
 use tracing::{debug, warn};
 
-use crate::backend::{Backend, BackendInput, BackendOutput};
-use crate::fill::depth_to_metres;
-use crate::geometry::PinholeIntrinsics;
+use didsee_backends::fill::depth_to_metres;
+use didsee_backends::{Backend, BackendInput, BackendOutput};
 
 /// Buffers reused across requests so the hot path does not allocate; one slot per request of
 /// a batch.
@@ -146,17 +145,6 @@ pub struct FrameJob<'a> {
     view: RequestView<'a>,
     preprocess: Duration,
     queue_wait: Duration,
-}
-
-impl FrameJob<'_> {
-    /// Requests that can share one backend call (same size and the same semantic wish).
-    pub fn batch_key(&self) -> (usize, usize, bool) {
-        (
-            self.valid.layout.width,
-            self.valid.layout.height,
-            self.valid.want_semantic,
-        )
-    }
 }
 
 /// A request after validation: answered already (error, status), or a frame to compute.
@@ -298,7 +286,7 @@ fn finish(
     let want_points = valid.want_points && valid.intrinsics.is_some();
     if let Some(k) = valid.intrinsics.filter(|_| want_points) {
         slot.points_m.resize(w * ht * 3, 0.0);
-        PinholeIntrinsics::from(k).organised_cloud(&out.depth_m, w, &mut slot.points_m);
+        k.organised_cloud(&out.depth_m, w, &mut slot.points_m);
     }
     let out = &slot.output;
     let layout = ResponseLayout::new(w, ht, has_class, want_points);

@@ -1,0 +1,83 @@
+//! The one small trait every depth-completion backend implements.
+//!
+//! The daemon converts the request's raw depth to metres (NaN = missing) before calling a
+//! backend, and turns the backend's metres into the response afterwards: backends see plain
+//! buffers and know nothing about iceoryx2.
+
+use std::time::Duration;
+
+use didsee_proto::{ColorEncoding, DepthRange};
+
+/// One frame handed to a backend.
+#[derive(Debug, Clone, Copy)]
+pub struct BackendInput<'a> {
+    pub width: usize,
+    pub height: usize,
+    /// H*W*3 interleaved.
+    pub color: &'a [u8],
+    pub color_encoding: ColorEncoding,
+    /// Raw depth in metres, NaN where the sensor gave none or it lay outside `range`.
+    pub depth_m: &'a [f32],
+    /// The request's range; `None` = the backend's default.
+    pub range: Option<DepthRange>,
+    pub want_semantic: bool,
+}
+
+/// A backend's answer. The daemon reuses one across requests (no allocation on the hot path),
+/// so a backend overwrites every field it uses: `clear()` first, then fill.
+#[derive(Debug, Clone, Default)]
+pub struct BackendOutput {
+    /// Completed depth in metres, `width * height` values.
+    pub depth_m: Vec<f32>,
+    /// Class per pixel; empty when the backend predicts none (or it was not asked for).
+    pub class_map: Vec<u8>,
+    pub num_classes: u32,
+    /// The range the backend worked in, if any.
+    pub range: Option<DepthRange>,
+    /// Time spent preparing model inputs (inside the backend).
+    pub preprocess: Duration,
+    pub model: Duration,
+}
+
+impl BackendOutput {
+    /// Resets to "nothing predicted", keeping the buffers' capacity.
+    pub fn clear(&mut self) {
+        self.depth_m.clear();
+        self.class_map.clear();
+        self.num_classes = 0;
+        self.range = None;
+        self.preprocess = Duration::ZERO;
+        self.model = Duration::ZERO;
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum BackendError {
+    #[error("{0}")]
+    Failed(String),
+}
+
+pub trait Backend {
+    /// Name shown by `didsee status`.
+    fn name(&self) -> &str;
+
+    /// Completes several frames of one size; models batch them into one call. `outs` has one
+    /// cleared output per input.
+    fn complete_batch(
+        &mut self,
+        inputs: &[BackendInput<'_>],
+        outs: &mut [BackendOutput],
+    ) -> Result<(), BackendError> {
+        for (input, out) in inputs.iter().zip(outs.iter_mut()) {
+            self.complete(input, out)?;
+        }
+        Ok(())
+    }
+
+    /// Completes `input` into `out` (already cleared by the caller).
+    fn complete(
+        &mut self,
+        input: &BackendInput<'_>,
+        out: &mut BackendOutput,
+    ) -> Result<(), BackendError>;
+}

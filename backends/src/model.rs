@@ -1,0 +1,194 @@
+//! The `didsee` backend: the DidSee model behind the daemon's backend trait.
+//!
+//! Preprocessing is the paper's: holes filled with the nearest valid depth (the `fill`
+//! backend's code), then the model's own normalisation into the depth range.
+
+use std::time::Instant;
+
+use candle_core::Device;
+use didsee_model::folder::ModelSource;
+use didsee_model::{DidSee, FrameInput, LoadOptions};
+use didsee_proto::{ColorEncoding, DepthRange};
+use tracing::info;
+
+use crate::backend::{Backend, BackendError, BackendInput, BackendOutput};
+use crate::embedded;
+use crate::fill::fill_nearest_depth;
+use crate::registry::BackendSpec;
+
+pub struct ModelBackend {
+    model: DidSee,
+    name: String,
+}
+
+fn device(name: Option<&str>) -> Result<Device, BackendError> {
+    match name.unwrap_or("cpu") {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" => {
+            #[cfg(feature = "cuda")]
+            {
+                Device::new_cuda(0).map_err(|e| BackendError::Failed(format!("--device cuda: {e}")))
+            }
+            #[cfg(not(feature = "cuda"))]
+            {
+                Err(BackendError::Failed(
+                    "--device cuda: this binary was built without the `cuda` feature \
+                     (cargo build --release --features cuda, needs nvcc)"
+                        .into(),
+                ))
+            }
+        }
+        other => Err(BackendError::Failed(format!(
+            "--device {other}: allowed cpu, cuda"
+        ))),
+    }
+}
+
+impl ModelBackend {
+    /// The model of `--model DIR`, or the embedded default without it.
+    pub fn load(spec: &BackendSpec) -> Result<Self, BackendError> {
+        let zero_snr = match spec.schedule.as_deref() {
+            None => None,
+            Some("zero-snr") => Some(true),
+            Some("original") => Some(false),
+            Some(other) => {
+                return Err(BackendError::Failed(format!(
+                    "--schedule {other}: allowed original, zero-snr"
+                )))
+            }
+        };
+        let options = LoadOptions {
+            steps: spec.steps,
+            zero_snr,
+        };
+        let t = Instant::now();
+        let device = device(spec.device.as_deref())?;
+        let (source, name) = match &spec.model {
+            Some(dir) => (ModelSource::Dir(dir), format!("didsee ({})", dir.display())),
+            None => (
+                embedded::source(),
+                "didsee (embedded default model)".to_string(),
+            ),
+        };
+        let model = DidSee::load_from(source, &device, &options, None)
+            .map_err(|e| BackendError::Failed(format!("loading {name}: {e}")))?;
+        info!(model = %name, secs = t.elapsed().as_secs_f32(), "model loaded");
+        Ok(Self { model, name })
+    }
+
+    pub fn model(&self) -> &DidSee {
+        &self.model
+    }
+}
+
+/// The depth the model sees for a raw sensor map in metres (NaN = missing): holes filled
+/// with the nearest valid depth, as in the paper. Training prepares its inputs with this same
+/// function, so the model is served exactly what it learned from.
+pub fn model_input_depth(
+    raw_m: &[f32],
+    width: usize,
+    height: usize,
+    range: DepthRange,
+) -> Vec<f32> {
+    let mut depth_m = raw_m.to_vec();
+    fill_nearest_depth(&mut depth_m, width, height);
+    // No valid pixel at all: the far end of the range is the least harmful prior.
+    for d in &mut depth_m {
+        if !d.is_finite() {
+            *d = range.max_m;
+        }
+    }
+    depth_m
+}
+
+/// Inputs the model takes: RGB order, holes filled, a range.
+struct Prepared {
+    rgb: Vec<u8>,
+    depth_m: Vec<f32>,
+    range: DepthRange,
+}
+
+impl ModelBackend {
+    fn prepare(&self, input: &BackendInput<'_>) -> Prepared {
+        let rgb = match input.color_encoding {
+            ColorEncoding::Rgb8 => input.color.to_vec(),
+            ColorEncoding::Bgr8 => input
+                .color
+                .chunks_exact(3)
+                .flat_map(|p| [p[2], p[1], p[0]])
+                .collect(),
+        };
+        let [lo, hi] = self.model.config.default_range_m;
+        let range = input.range.unwrap_or(DepthRange {
+            min_m: lo,
+            max_m: hi,
+        });
+        let depth_m = model_input_depth(input.depth_m, input.width, input.height, range);
+        Prepared {
+            rgb,
+            depth_m,
+            range,
+        }
+    }
+}
+
+impl Backend for ModelBackend {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn complete(
+        &mut self,
+        input: &BackendInput<'_>,
+        out: &mut BackendOutput,
+    ) -> Result<(), BackendError> {
+        self.complete_batch(std::slice::from_ref(input), std::slice::from_mut(out))
+    }
+
+    fn complete_batch(
+        &mut self,
+        inputs: &[BackendInput<'_>],
+        outs: &mut [BackendOutput],
+    ) -> Result<(), BackendError> {
+        let t0 = Instant::now();
+        let prepared: Vec<Prepared> = inputs.iter().map(|i| self.prepare(i)).collect();
+        let frames: Vec<FrameInput<'_>> = inputs
+            .iter()
+            .zip(&prepared)
+            .map(|(i, p)| FrameInput {
+                width: i.width,
+                height: i.height,
+                rgb: &p.rgb,
+                depth_m: &p.depth_m,
+                range_m: [p.range.min_m, p.range.max_m],
+            })
+            .collect();
+        let preprocess = t0.elapsed();
+        let want_semantic = inputs.iter().any(|i| i.want_semantic);
+        let t1 = Instant::now();
+        let (results, _) = self
+            .model
+            .predict(&frames, want_semantic)
+            .map_err(|e| BackendError::Failed(e.to_string()))?;
+        let model = t1.elapsed();
+        let num_classes = self.model.config.palette.len() as u32;
+        for ((out, result), (input, p)) in outs
+            .iter_mut()
+            .zip(results)
+            .zip(inputs.iter().zip(&prepared))
+        {
+            out.depth_m = result.depth_m;
+            if input.want_semantic {
+                if let Some(c) = result.class_map {
+                    out.class_map = c;
+                    out.num_classes = num_classes;
+                }
+            }
+            out.range = Some(p.range);
+            // The batch shares its time: each request reports the whole call.
+            out.preprocess = preprocess;
+            out.model = model;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,93 @@
+//! How well a model's autoencoder alone reproduces ground-truth depth: every frame's GT depth
+//! is normalised by the range, encoded, decoded and compared with itself. This is the floor
+//! under the model's accuracy (the UNet's prediction goes through the same decoder), reported
+//! on the object mask and on all pixels with valid GT.
+//!
+//!     cargo run --release -p didsee-service --example vae_round_trip -- DATA [N] [MODEL_DIR]
+//!
+//! DATA is a `didsee synth` folder; MODEL_DIR defaults to the embedded model.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use didsee_lab::data as datasets;
+use didsee_model::folder::ModelSource;
+use didsee_model::pipeline::{DidSee, LoadOptions};
+
+#[derive(Default)]
+struct Errors {
+    sq: f64,
+    abs: f64,
+    n: f64,
+}
+
+impl Errors {
+    fn add(&mut self, e: f64) {
+        self.sq += e * e;
+        self.abs += e.abs();
+        self.n += 1.0;
+    }
+    fn line(&self, what: &str) -> String {
+        let n = self.n.max(1.0);
+        format!(
+            "{what}: RMSE {:.4} m, MAE {:.4} m over {} px",
+            (self.sq / n).sqrt(),
+            self.abs / n,
+            self.n
+        )
+    }
+}
+
+fn main() -> Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let Some(data) = args.first().map(PathBuf::from) else {
+        bail!("usage: vae_round_trip DATA [N] [MODEL_DIR]");
+    };
+    let limit: usize = match args.get(1) {
+        Some(n) => n
+            .parse()
+            .with_context(|| format!("N {n:?}: a frame count"))?,
+        None => 40,
+    };
+    let dev = Device::Cpu;
+    let opts = LoadOptions::default();
+    let model = match args.get(2) {
+        Some(dir) => DidSee::load_from(ModelSource::Dir(dir.as_ref()), &dev, &opts, None)?,
+        None => DidSee::load_from(didsee_backends::embedded::source(), &dev, &opts, None)?,
+    };
+    let [lo, hi] = model.config.default_range_m;
+    let dataset = datasets::open("synthetic", &data, &datasets::OpenOptions::default())?;
+    let (mut object, mut all) = (Errors::default(), Errors::default());
+    for i in 0..limit.min(dataset.len()) {
+        let s = dataset.load(i)?;
+        let valid = |d: f32| d.is_finite() && (lo..=hi).contains(&d);
+        let plane: Vec<f32> = s
+            .gt_depth_m
+            .iter()
+            .map(|&d| {
+                if valid(d) {
+                    2.0 * (d - lo) / (hi - lo) - 1.0
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let image = Tensor::from_vec(plane.repeat(3), (1, 3, s.height, s.width), &dev)?;
+        let decoded = model.decode(&model.encode(&image)?)?.mean_keepdim(1)?;
+        let out = decoded.flatten_all()?.to_vec1::<f32>()?;
+        for ((&gt, &v), &on_object) in s.gt_depth_m.iter().zip(&out).zip(&s.object_mask) {
+            if !valid(gt) {
+                continue;
+            }
+            let e = f64::from((v.clamp(-1.0, 1.0) + 1.0) / 2.0 * (hi - lo) + lo - gt);
+            all.add(e);
+            if on_object {
+                object.add(e);
+            }
+        }
+    }
+    println!("{}", object.line("object pixels"));
+    println!("{}", all.line("all valid-GT pixels"));
+    Ok(())
+}

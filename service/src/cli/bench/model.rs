@@ -1,0 +1,130 @@
+//! `didsee bench model`: time per stage of the DidSee pipeline, in-process.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Result};
+use candle_core::Device;
+use clap::Args;
+use didsee_model::{DidSee, FrameInput, LoadOptions, StageTimes};
+
+#[derive(Args, Debug)]
+pub struct ModelArgs {
+    /// Model folder (default: the embedded model); or --random-sd2 for the SD2-size
+    /// architecture with random weights.
+    #[arg(long, value_name = "DIR", conflicts_with = "random_sd2")]
+    model: Option<PathBuf>,
+    /// Build the full SD2-size DidSee (865M-parameter UNet, SD2 VAE) with random weights.
+    #[arg(long)]
+    random_sd2: bool,
+    #[arg(long, default_value_t = 320)]
+    width: usize,
+    #[arg(long, default_value_t = 240)]
+    height: usize,
+    /// Requests per call (repeatable); default 1 and 2.
+    #[arg(long)]
+    batch: Vec<usize>,
+    /// Timed calls per batch size, after one untimed warm-up call.
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+    /// Also decode the semantic branch (as a request with a class map would).
+    #[arg(long)]
+    semantic: bool,
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+pub fn run(a: ModelArgs) -> Result<()> {
+    if a.width == 0 || a.height == 0 || a.width > 4096 || a.height > 4096 {
+        bail!(
+            "--width/--height {}x{}: each must be in 1..=4096",
+            a.width,
+            a.height
+        );
+    }
+    let device = Device::Cpu;
+    let t = Instant::now();
+    let (model, name) = if a.random_sd2 {
+        (
+            didsee_model::sd2::random_sd2(&device)?,
+            "SD2-size DidSee, random weights".to_string(),
+        )
+    } else if let Some(dir) = &a.model {
+        (
+            DidSee::load(dir, &device, &LoadOptions::default())?,
+            dir.display().to_string(),
+        )
+    } else {
+        (
+            DidSee::load_from(
+                didsee_backends::embedded::source(),
+                &device,
+                &LoadOptions::default(),
+                None,
+            )?,
+            "the embedded default model".to_string(),
+        )
+    };
+    println!(
+        "model: {name} (built in {:.1} s)",
+        t.elapsed().as_secs_f64()
+    );
+    println!(
+        "input: {}x{} RGB-D, 1 step, CPU, {} threads",
+        a.width,
+        a.height,
+        rayon_threads()
+    );
+    let batches = if a.batch.is_empty() {
+        vec![1, 2]
+    } else {
+        a.batch.clone()
+    };
+    let n = a.width * a.height;
+    let rgb: Vec<u8> = (0..n * 3).map(|i| (i % 251) as u8).collect();
+    let depth: Vec<f32> = (0..n).map(|i| 0.5 + (i % 640) as f32 / 1000.0).collect();
+    println!("| batch | preprocess (ms) | VAE encode (ms) | UNet (ms) | VAE decode (ms) | per call (ms) | per request (ms) |");
+    println!("|---|---|---|---|---|---|---|");
+    for &b in &batches {
+        if b == 0 {
+            bail!("--batch 0: must be at least 1");
+        }
+        let frame = FrameInput {
+            width: a.width,
+            height: a.height,
+            rgb: &rgb,
+            depth_m: &depth,
+            range_m: [0.3, 1.5],
+        };
+        let frames = vec![frame; b];
+        model.predict(&frames, a.semantic)?;
+        let mut sum = StageTimes::default();
+        let mut total = Duration::ZERO;
+        for _ in 0..a.repeats.max(1) {
+            let t = Instant::now();
+            let (_, st) = model.predict(&frames, a.semantic)?;
+            total += t.elapsed();
+            sum.preprocess += st.preprocess;
+            sum.encode += st.encode;
+            sum.unet += st.unet;
+            sum.decode += st.decode;
+        }
+        let r = a.repeats.max(1) as u32;
+        println!(
+            "| {b} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |",
+            ms(sum.preprocess / r),
+            ms(sum.encode / r),
+            ms(sum.unet / r),
+            ms(sum.decode / r),
+            ms(total / r),
+            ms(total / r) / b as f64
+        );
+    }
+    Ok(())
+}
+
+fn rayon_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
