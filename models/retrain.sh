@@ -62,8 +62,8 @@ $didsee train --data "$WORK/train" --init "$WORK/init2" \
     --out "$WORK/unet2" --steps 700 --batch 2 --crop 320x192 --lr 3e-4 --checkpoint-every 50 \
     $(resume "$WORK/unet2")
 
-# C. Autoencoder without the mid-block attention, from A's final weights (measured 63 ms less
-#    per 320x240 request): 400 steps on 128x128 crops, 600 more with the images the decoder
+# C. Autoencoder without the mid-block attention, from A's final weights (cheaper per request,
+#    docs/measurements.md): 400 steps on 128x128 crops, 600 more with the images the decoder
 #    produces at inference (GT depth, palette) weighted 4x, then 120 on 320x192.
 reached "$WORK/vae3" 400 || $didsee train-vae --data "$WORK/train" --init "$WORK/vae/model" \
     --config models/vae-no-attention.json --out "$WORK/vae3" --steps 400 --batch 2 \
@@ -78,8 +78,8 @@ $didsee train-vae --data "$WORK/train" --out "$WORK/vae3" \
 # D. B's final UNet with C's autoencoder on 320x192 crops, object pixels weighted 4x, lr 3e-4:
 #    600 steps at the paper's semantic weight 0.1, then 100 at 0.5 (tried because the class
 #    map stayed collapsed; depth got worse), then back to 0.1 at lr 1.5e-4 up to UNET3_STEPS.
-#    Session 3 embedded step 800 (stage E starts from it): runs on to step 1400 (lr 7.5e-5 from 1050, --accumulate
-#    2) did not improve the object metrics on a validation set (synth --seed 3).
+#    Stage E starts from step 800: runs on to step 1400 (lr 7.5e-5 from 1050, --accumulate 2)
+#    did not improve the object metrics on a validation set (synth --seed 3).
 model_with_vae "$WORK/unet2/model" "$WORK/vae3/model" "$WORK/init3"
 unet3() { $didsee train --data "$WORK/train" --init "$WORK/init3" --out "$WORK/unet3" \
     --batch 2 --crop 320x192 --object-weight 4 --checkpoint-every 50 "$@"; }
@@ -89,8 +89,8 @@ unet3 --steps "$UNET3_STEPS" --lr 1.5e-4 --resume
 
 # E. C's autoencoder fine-tuned with the transparent and specular pixels of the RGB images
 #    weighted 10x (half the crops placed on such a pixel): 400 steps on 128x128 crops, 80 on
-#    320x192. Then D's UNet (step UNET3_STEPS) with it: 700 steps at lr 2e-4. The embedded
-#    model of session 4 is step 700; later checkpoints (lr 1e-4) were worse on validation.
+#    320x192. Then D's UNet (step UNET3_STEPS) with it: 700 steps at lr 2e-4. Stage F starts
+#    from step 700; later checkpoints (lr 1e-4) were worse on validation.
 reached "$WORK/vae6" 400 || $didsee train-vae --data "$WORK/train" --init "$WORK/vae3/model" \
     --out "$WORK/vae6" --steps 400 --batch 2 --crop 128x128 --lr 5e-4 --output-weight 4 \
     --rgb-object-weight 10 --object-crops 0.5 --checkpoint-every 100 $(resume "$WORK/vae6")
@@ -104,7 +104,7 @@ $didsee train --data "$WORK/train" --init "$WORK/init6" --out "$WORK/unet6" --st
 
 # F. E's UNet, lr 5e-5, with --object-rmse-weight 1, 600 steps with a checkpoint every 25
 #    (all kept). Each checkpoint and the start are evaluated on the validation set (synth
-#    --count 100 --seed 3), and examples/choose_checkpoint.rs applies the rule of
+#    --count 100 --seed 3), and lab/examples/choose_checkpoint.rs applies the rule of
 #    models/README.md. The committed weights are step 600; a retrain gives other weights
 #    (candle's initialisation and VAE noise are unseeded) and may choose another step.
 [ -f "$WORK/val/dataset.json" ] || $didsee synth --out "$WORK/val" --count 100 --seed 3
@@ -118,7 +118,7 @@ eval_val() {
 }
 eval_val "$WORK/unet6/model" "$WORK/eval9/start"
 for c in "$WORK"/unet9/checkpoint-*; do eval_val "$c" "$WORK/eval9/$(basename "$c")"; done
-chosen=$(cargo run --release -q -p didsee-service --example choose_checkpoint -- \
+chosen=$(cargo run --release -q -p didsee-lab --example choose_checkpoint -- \
     "$WORK/eval9/start" "$WORK"/eval9/checkpoint-*)
 
 rm -rf models/embedded

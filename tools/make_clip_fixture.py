@@ -1,7 +1,7 @@
 """Tiny random CLIP text encoder (transformers CLIPTextModel) and its output, for the Rust
 parity test of the empty-prompt embedding that `didsee init-from-sd2` computes.
 
-    /work/ref-venv/bin/python tools/make_clip_fixture.py
+    target/ref-venv/bin/python tools/make_clip_fixture.py
 
 Writes tests/fixtures/tiny-sd2-text-encoder/text_encoder/{config.json, model.safetensors} and
 tests/fixtures/reference/clip_text.safetensors (`input_ids` [1, 8] as float32, `last_hidden_state`

@@ -7,14 +7,15 @@
 #   diffusers   0.43.0
 #   safetensors 0.8.0
 #   numpy       2.4.6
-#   (install: pip install torch==2.15.0 diffusers==0.43.0 safetensors==0.8.0 numpy==2.4.6)
+#   (install into a venv of its own, see tools/README.md:
+#    pip install torch==2.15.0 diffusers==0.43.0 safetensors==0.8.0 numpy==2.4.6)
 #
 # Regenerate (from the repository root):
-#   /work/ref-venv/bin/python tools/make_reference_fixtures.py
+#   target/ref-venv/bin/python tools/make_reference_fixtures.py
 #
 # Everything is built from fixed seeds: tiny random-weight models in diffusers layout, plus
-# reference inputs/outputs computed with torch + diffusers. See tools/README.md and
-# /work/shared/notes/model.md (the model definition these fixtures follow; note x0 = -v).
+# reference inputs/outputs computed with torch + diffusers. See tools/README.md. The pipeline
+# is DidSee's (arXiv 2506.21034) single-step inference as model/ implements it; note x0 = -v.
 """Make tiny DidSee / SD2 reference fixtures under tests/fixtures/."""
 
 import argparse
@@ -93,7 +94,7 @@ SCHED_CONFIG = dict(
 
 
 # --------------------------------------------------------------------------------------------
-# Cross-task self-attention (GeoWizard style), model.md section 6.
+# Cross-task self-attention (GeoWizard style) in every attn1, reusing its projections.
 # --------------------------------------------------------------------------------------------
 class CrossTaskAttnProcessor:
     """Joint depth/semantic self-attention for attn1.
@@ -159,7 +160,7 @@ def install_cross_task_attention(unet):
 
 
 def check_toy_attention():
-    """model.md's toy numbers: identity projections, 1 head, C=2, N=2."""
+    """Hand-computed toy numbers: identity projections, 1 head, C=2, N=2, batch [depth; semantic]."""
     attn = Attention(query_dim=2, heads=1, dim_head=2, bias=False, out_bias=True)
     with torch.no_grad():
         for lin in (attn.to_q, attn.to_k, attn.to_v, attn.to_out[0]):
@@ -269,7 +270,7 @@ def stats(name, t):
 
 
 # --------------------------------------------------------------------------------------------
-# Pipeline (model.md "Pipeline (inference)"), single step, on the saved tiny-didsee folder.
+# Pipeline (single-step inference, as in tools/README.md), on the saved tiny-didsee folder.
 # --------------------------------------------------------------------------------------------
 def run_pipeline(folder, rgb_u8, depth_m, rng_m):
     cfg = json.load(open(os.path.join(folder, "didsee.json")))
@@ -345,7 +346,7 @@ def make_scheduler_json(path):
         ref = alphas_cumprod_f64(rescale)
         out[f"alphas_cumprod_{key}_float64"] = [float(v) for v in ref]
         assert np.abs(ac - ref).max() < 5e-7, (key, np.abs(ac - ref).max())
-    # model.md table
+    # Reference alpha_bar values of the SD2 schedule, original and zero-terminal-SNR (float64).
     table = {0: (0.99915000, 0.99915000), 1: (0.99829603, 0.99823345),
              499: (0.27766965, 0.24235917), 500: (0.27633268, 0.24101878),
              998: (4.7166989e-3, 1.9678881e-7), 999: (4.6600985e-3, 0.0)}
@@ -380,8 +381,8 @@ def check_timestep_embedding(path):
     `embedding` is diffusers' float32 output. At t=999 the arguments reach ~1000 rad, where one
     float32 ulp of the frequency moves cos by up to ~6e-5, so implementations agree only to ~1e-4
     (torch's float32 exp differs by an ulp from numpy's at some indices). `embedding_float64` is
-    the same formula in float64 throughout, for reference. model.md's listed values come from
-    float32 frequencies with a float64 cos, i.e. neither of these exactly.
+    the same formula in float64 throughout, for reference. The expected values checked below
+    come from float32 frequencies with a float64 cos, i.e. neither of these exactly.
     """
     tp = Timesteps(320, flip_sin_to_cos=True, downscale_freq_shift=0)
     e = tp(torch.tensor([999.0]))
