@@ -41,7 +41,8 @@ fn daemon_serves_the_model_and_matches_the_pipeline() {
     let range = DepthRange::new(0.3, 1.5).unwrap();
     let frame = Frame::realsense(w, h, &rgb, &depth_mm, 0.001)
         .with_range_m(range)
-        .with_semantic();
+        .with_semantic()
+        .with_model_only();
     let mut client = Client::connect(&service).unwrap();
     let done = client.complete(&frame).unwrap();
     let depth_m: Vec<f32> = depth_mm.iter().map(|&d| d as f32 * 0.001).collect();
@@ -81,6 +82,44 @@ fn daemon_serves_the_model_and_matches_the_pipeline() {
     assert!(done.class_map.is_none());
     let status = client.status().unwrap();
     assert!(status.backend.starts_with("didsee"), "{}", status.backend);
+}
+
+/// The default (fused) answer: every pixel whose sensor depth is valid and whose class is
+/// background or diffuse comes back with exactly the sensor's depth (u16 in, f32 out); every
+/// other pixel is the model's, and the source map says which is which.
+#[test]
+fn fused_output_keeps_the_sensor_depth_where_it_can_be_trusted() {
+    let service = unique_service("fused");
+    let model_arg = tiny_model().to_string_lossy().to_string();
+    let _daemon = start_daemon(&service, &["--backend", "didsee", "--model", &model_arg]);
+    let (w, h) = (40u32, 30u32);
+    let (rgb, depth_mm) = frame_data(w as usize, h as usize, true);
+    let frame = Frame::realsense(w, h, &rgb, &depth_mm, 0.001)
+        .with_semantic()
+        .with_source_map();
+    let mut client = Client::connect(&service).unwrap();
+    let done = client.complete(&frame).unwrap();
+    let classes = done.class_map.as_deref().unwrap();
+    let source = done.source_map.as_deref().unwrap();
+    let (mut kept, mut inserted) = (0, 0);
+    for i in 0..(w * h) as usize {
+        let trusted = depth_mm[i] > 0 && classes[i] <= 1;
+        assert!(done.depth_m[i].is_finite(), "pixel {i} has no depth");
+        if trusted {
+            assert_eq!(done.depth_m[i], depth_mm[i] as f32 * 0.001, "pixel {i}");
+            assert_eq!(source[i], 0, "pixel {i}");
+            kept += 1;
+        } else {
+            assert_eq!(source[i], 1, "pixel {i}");
+            inserted += 1;
+        }
+    }
+    assert!(kept > 0 && inserted > 0, "kept {kept}, inserted {inserted}");
+    // Without the source flag there is no source section.
+    let done = client
+        .complete(&Frame::realsense(w, h, &rgb, &depth_mm, 0.001))
+        .unwrap();
+    assert!(done.source_map.is_none());
 }
 
 #[test]

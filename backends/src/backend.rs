@@ -21,6 +21,9 @@ pub struct BackendInput<'a> {
     /// The request's range; `None` = the backend's default.
     pub range: Option<DepthRange>,
     pub want_semantic: bool,
+    /// The network's own depth everywhere (`true`, as the paper evaluates it) instead of the
+    /// sensor-trusting fusion (`false`, the default).
+    pub model_only: bool,
 }
 
 /// A backend's answer. The daemon reuses one across requests (no allocation on the hot path),
@@ -32,6 +35,9 @@ pub struct BackendOutput {
     /// Class per pixel; empty when the backend predicts none (or it was not asked for).
     pub class_map: Vec<u8>,
     pub num_classes: u32,
+    /// Per pixel, where its depth came from ([`crate::fusion::DepthSource`]); empty when the
+    /// backend does not say.
+    pub source_map: Vec<u8>,
     /// The range the backend worked in, if any.
     pub range: Option<DepthRange>,
     /// Time spent preparing model inputs (inside the backend).
@@ -45,6 +51,7 @@ impl BackendOutput {
         self.depth_m.clear();
         self.class_map.clear();
         self.num_classes = 0;
+        self.source_map.clear();
         self.range = None;
         self.preprocess = Duration::ZERO;
         self.model = Duration::ZERO;

@@ -4,6 +4,7 @@ use std::time::Instant;
 
 use crate::backend::{Backend, BackendError, BackendInput, BackendOutput};
 use crate::fill::{fill_missing_depth, FillMethod};
+use crate::fusion::DepthSource;
 
 /// Returns the raw depth unchanged: measures the transport alone.
 #[derive(Debug, Default)]
@@ -49,6 +50,13 @@ impl Backend for FillBackend {
     ) -> Result<(), BackendError> {
         let t = Instant::now();
         out.depth_m.extend_from_slice(input.depth_m);
+        out.source_map.extend(input.depth_m.iter().map(|d| {
+            if d.is_finite() {
+                DepthSource::Sensor as u8
+            } else {
+                DepthSource::Fill as u8
+            }
+        }));
         fill_missing_depth(
             &mut out.depth_m,
             input.color,

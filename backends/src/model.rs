@@ -14,11 +14,13 @@ use tracing::info;
 use crate::backend::{Backend, BackendError, BackendInput, BackendOutput};
 use crate::embedded;
 use crate::fill::fill_nearest_depth;
+use crate::fusion::{fuse, DepthSource, FusionSettings};
 use crate::registry::BackendSpec;
 
 pub struct ModelBackend {
     model: DidSee,
     name: String,
+    fusion: FusionSettings,
 }
 
 fn device(name: Option<&str>) -> Result<Device, BackendError> {
@@ -73,7 +75,11 @@ impl ModelBackend {
         let model = DidSee::load_from(source, &device, &options, None)
             .map_err(|e| BackendError::Failed(format!("loading {name}: {e}")))?;
         info!(model = %name, secs = t.elapsed().as_secs_f32(), "model loaded");
-        Ok(Self { model, name })
+        Ok(Self {
+            model,
+            name,
+            fusion: spec.fusion,
+        })
     }
 
     pub fn model(&self) -> &DidSee {
@@ -101,6 +107,30 @@ pub fn model_input_depth(
     depth_m
 }
 
+/// The range `auto` normalises with: the model's own training range when the frame's valid
+/// depth (1st to 99th percentile) lies inside it, else that percentile span widened by 10 %
+/// on each side (and at least 0.2 m wide), so that a frame outside the training range is not
+/// clipped into it. Fewer than 1 % valid pixels: the training range.
+pub fn auto_range(depth_m: &[f32], trained: DepthRange) -> DepthRange {
+    let mut valid: Vec<f32> = depth_m.iter().copied().filter(|d| d.is_finite()).collect();
+    if valid.len() * 100 < depth_m.len() || valid.is_empty() {
+        return trained;
+    }
+    let at = |valid: &mut Vec<f32>, q: f64| {
+        let k = ((valid.len() - 1) as f64 * q).round() as usize;
+        *valid.select_nth_unstable_by(k, f32::total_cmp).1
+    };
+    let (p1, p99) = (at(&mut valid, 0.01), at(&mut valid, 0.99));
+    if p1 >= trained.min_m && p99 <= trained.max_m {
+        return trained;
+    }
+    let margin = ((p99 - p1) * 0.1).max(0.1);
+    DepthRange {
+        min_m: (p1 - margin).max(0.0),
+        max_m: p99 + margin,
+    }
+}
+
 /// Inputs the model takes: RGB order, holes filled, a range.
 struct Prepared {
     rgb: Vec<u8>,
@@ -119,10 +149,13 @@ impl ModelBackend {
                 .collect(),
         };
         let [lo, hi] = self.model.config.default_range_m;
-        let range = input.range.unwrap_or(DepthRange {
+        let trained = DepthRange {
             min_m: lo,
             max_m: hi,
-        });
+        };
+        let range = input
+            .range
+            .unwrap_or_else(|| auto_range(input.depth_m, trained));
         let depth_m = model_input_depth(input.depth_m, input.width, input.height, range);
         Prepared {
             rgb,
@@ -164,7 +197,8 @@ impl Backend for ModelBackend {
             })
             .collect();
         let preprocess = t0.elapsed();
-        let want_semantic = inputs.iter().any(|i| i.want_semantic);
+        // Fusion reads the class map to know where the sensor cannot be trusted.
+        let want_semantic = inputs.iter().any(|i| i.want_semantic || !i.model_only);
         let t1 = Instant::now();
         let (results, _) = self
             .model
@@ -177,12 +211,25 @@ impl Backend for ModelBackend {
             .zip(results)
             .zip(inputs.iter().zip(&prepared))
         {
-            out.depth_m = result.depth_m;
-            if input.want_semantic {
-                if let Some(c) = result.class_map {
-                    out.class_map = c;
-                    out.num_classes = num_classes;
-                }
+            let class_map = result.class_map.unwrap_or_default();
+            if input.model_only {
+                out.depth_m = result.depth_m;
+                out.source_map
+                    .resize(input.depth_m.len(), DepthSource::Model as u8);
+            } else {
+                fuse(
+                    input.depth_m,
+                    &result.depth_m,
+                    &class_map,
+                    input.width,
+                    &self.fusion,
+                    &mut out.depth_m,
+                    &mut out.source_map,
+                );
+            }
+            if input.want_semantic && !class_map.is_empty() {
+                out.class_map = class_map;
+                out.num_classes = num_classes;
             }
             out.range = Some(p.range);
             // The batch shares its time: each request reports the whole call.
@@ -190,5 +237,41 @@ impl Backend for ModelBackend {
             out.model = model;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TRAINED: DepthRange = DepthRange {
+        min_m: 0.3,
+        max_m: 1.5,
+    };
+
+    #[test]
+    fn auto_range_keeps_the_training_range_for_frames_inside_it() {
+        let d: Vec<f32> = (0..1000).map(|i| 0.4 + i as f32 * 1e-3).collect();
+        assert_eq!(auto_range(&d, TRAINED), TRAINED);
+    }
+
+    #[test]
+    fn auto_range_follows_a_frame_beyond_the_training_range() {
+        // A bookshelf at 1.7-2.5 m with holes: nothing may be clipped to 1.5 m.
+        let d: Vec<f32> = (0..1000)
+            .map(|i| {
+                if i % 9 == 0 {
+                    f32::NAN
+                } else {
+                    1.7 + (i % 800) as f32 * 1e-3
+                }
+            })
+            .collect();
+        let r = auto_range(&d, TRAINED);
+        assert!(r.min_m < 1.7 && r.max_m > 2.49, "{r:?}");
+        // Almost no depth: the training range.
+        let mut sparse = vec![f32::NAN; 1000];
+        sparse[0] = 3.0;
+        assert_eq!(auto_range(&sparse, TRAINED), TRAINED);
     }
 }

@@ -19,6 +19,8 @@ pub struct BackendSpec {
     pub schedule: Option<String>,
     /// `cpu` or `cuda`.
     pub device: Option<String>,
+    /// How `didsee` fuses its depth with the sensor's.
+    pub fusion: crate::fusion::FusionSettings,
 }
 
 /// Builds any backend, the model one included.

@@ -38,6 +38,10 @@ pub struct Frame<'a> {
     pub range: Option<DepthRange>,
     pub want_semantic: bool,
     pub want_points: bool,
+    /// The network's own depth everywhere instead of the default sensor-trusting fusion.
+    pub model_only: bool,
+    /// Ask for the per-pixel source map (0 sensor, 1 model, 2 classical fill).
+    pub want_source: bool,
     pub frame_seq: u64,
     pub capture_time_ns: u64,
 }
@@ -79,6 +83,8 @@ impl<'a> Frame<'a> {
             range: None,
             want_semantic: false,
             want_points: false,
+            model_only: false,
+            want_source: false,
             frame_seq: 0,
             capture_time_ns: 0,
         }
@@ -103,6 +109,16 @@ impl<'a> Frame<'a> {
     }
     pub fn with_semantic(mut self) -> Self {
         self.want_semantic = true;
+        self
+    }
+    /// The network's own depth at every pixel (the paper's output), not fused with the sensor.
+    pub fn with_model_only(mut self) -> Self {
+        self.model_only = true;
+        self
+    }
+    /// Also return where each pixel's depth came from.
+    pub fn with_source_map(mut self) -> Self {
+        self.want_source = true;
         self
     }
     pub fn with_points(mut self) -> Self {
@@ -155,6 +171,12 @@ impl<'a> Frame<'a> {
         }
         if self.want_points {
             h.flags |= RequestFlags::WANT_POINTS;
+        }
+        if self.model_only {
+            h.flags |= RequestFlags::MODEL_ONLY;
+        }
+        if self.want_source {
+            h.flags |= RequestFlags::WANT_SOURCE;
         }
         h
     }
@@ -227,6 +249,8 @@ pub struct Completed {
     pub class_map: Option<Vec<u8>>,
     /// Organised cloud, H*W*3 metres (x right, y down, z forward), NaN where depth is NaN.
     pub points_m: Option<Vec<f32>>,
+    /// Per pixel: 0 the sensor's depth, 1 the model's (aligned), 2 a classical fill.
+    pub source_map: Option<Vec<u8>>,
     /// The range the backend normalised into.
     pub range: Option<DepthRange>,
     pub timings: StageTimingsUs,
@@ -249,6 +273,7 @@ impl Completed {
             depth_m: v.depth_m.to_vec(),
             class_map: v.class_map.map(<[u8]>::to_vec),
             points_m: v.points_m.as_ref().map(|p| p.to_vec()),
+            source_map: v.source_map.map(<[u8]>::to_vec),
             range: DepthRange::new(h.range_min_m, h.range_max_m).ok(),
             timings: h.timings,
             round_trip,

@@ -89,7 +89,16 @@ impl RequestFlags {
     pub const WANT_POINTS: u32 = 1 << 1;
     /// `fx, fy, cx, cy` are set.
     pub const HAS_INTRINSICS: u32 = 1 << 2;
-    pub const ALL: u32 = Self::WANT_SEMANTIC | Self::WANT_POINTS | Self::HAS_INTRINSICS;
+    /// Return the network's own depth at every pixel (the paper's output) instead of the
+    /// default fusion, which keeps the sensor's depth where it can be trusted.
+    pub const MODEL_ONLY: u32 = 1 << 3;
+    /// Return the per-pixel source map (u8: 0 sensor, 1 model, 2 classical fill).
+    pub const WANT_SOURCE: u32 = 1 << 4;
+    pub const ALL: u32 = Self::WANT_SEMANTIC
+        | Self::WANT_POINTS
+        | Self::HAS_INTRINSICS
+        | Self::MODEL_ONLY
+        | Self::WANT_SOURCE;
 }
 
 /// Bits of `ResponseHeader::sections`: which optional parts follow the depth map.
@@ -101,6 +110,7 @@ impl ResponseSections {
     pub const POINTS: u32 = 1 << 2;
     /// The payload is UTF-8 JSON (status responses).
     pub const JSON: u32 = 1 << 3;
+    pub const SOURCE_MAP: u32 = 1 << 4;
 }
 
 /// Outcome of a request. Everything but `Ok` carries a message naming the field at fault.

@@ -57,6 +57,9 @@ pub struct ResponseLayout {
     pub class_len: usize,
     pub points_offset: Option<usize>,
     pub points_len: usize,
+    /// The source map (u8 per pixel) comes last, so that the other offsets do not depend on it.
+    pub source_offset: Option<usize>,
+    pub source_len: usize,
     pub total_len: usize,
 }
 
@@ -88,13 +91,27 @@ impl ResponseLayout {
             class_len,
             points_offset,
             points_len,
+            source_offset: None,
+            source_len: 0,
             total_len: end,
         }
     }
 
+    /// The same layout with the source map appended (when `source` is set).
+    pub fn with_source_map(mut self, source: bool) -> Self {
+        if source && self.source_offset.is_none() {
+            let off = align_up(self.total_len, SECTION_ALIGN);
+            let pixels = self.width * self.height;
+            self.source_offset = Some(off);
+            self.source_len = pixels;
+            self.total_len = off + pixels;
+        }
+        self
+    }
+
     /// Layout of the largest answer a request of this size can get.
     pub fn largest(width: usize, height: usize) -> Self {
-        Self::new(width, height, true, true)
+        Self::new(width, height, true, true).with_source_map(true)
     }
 }
 
@@ -121,6 +138,16 @@ mod tests {
         assert_eq!(l.class_offset, Some(64));
         assert_eq!(l.points_offset, Some(128));
         assert_eq!(l.total_len, 128 + 180);
+        // The source map comes last, so the other offsets stay where they were.
+        let s = l.with_source_map(true);
+        assert_eq!((s.class_offset, s.points_offset), (Some(64), Some(128)));
+        assert_eq!((s.source_offset, s.total_len), (Some(320), 335));
+        assert_eq!(
+            ResponseLayout::new(5, 3, false, false)
+                .with_source_map(true)
+                .source_offset,
+            Some(64)
+        );
         let l = ResponseLayout::new(5, 3, false, true);
         assert_eq!(l.points_offset, Some(64));
         let l = ResponseLayout::new(5, 3, false, false);

@@ -55,6 +55,8 @@ pub struct ValidRequest {
     pub intrinsics: Option<Intrinsics>,
     pub want_semantic: bool,
     pub want_points: bool,
+    pub model_only: bool,
+    pub want_source: bool,
     pub layout: RequestLayout,
 }
 
@@ -87,7 +89,7 @@ pub fn validate_request(
         return fail(
             Status::InvalidFlags,
             format!(
-                "flags: unknown bits {:#x}; allowed 0x1 semantic, 0x2 points, 0x4 intrinsics",
+                "flags: unknown bits {:#x}; allowed 0x1 semantic, 0x2 points, 0x4 intrinsics, 0x8 model only, 0x10 source map",
                 h.flags & !RequestFlags::ALL
             ),
         );
@@ -110,6 +112,8 @@ pub fn validate_request(
             intrinsics: None,
             want_semantic: false,
             want_points: false,
+            model_only: false,
+            want_source: false,
             layout: RequestLayout::new(0, 0, DepthEncoding::F32Metres),
         });
     }
@@ -232,6 +236,8 @@ pub fn validate_request(
         intrinsics,
         want_semantic: h.flags & RequestFlags::WANT_SEMANTIC != 0,
         want_points,
+        model_only: h.flags & RequestFlags::MODEL_ONLY != 0,
+        want_source: h.flags & RequestFlags::WANT_SOURCE != 0,
         layout,
     })
 }

@@ -112,6 +112,8 @@ pub struct ResponseView<'a> {
     pub class_map: Option<&'a [u8]>,
     /// Organised cloud, H*W*3 f32 metres (x right, y down, z forward); NaN where depth is NaN.
     pub points_m: Option<Cow<'a, [f32]>>,
+    /// Where each pixel's depth came from: 0 sensor, 1 model (aligned), 2 classical fill.
+    pub source_map: Option<&'a [u8]>,
 }
 
 impl<'a> ResponseView<'a> {
@@ -122,7 +124,8 @@ impl<'a> ResponseView<'a> {
             ht,
             h.sections & ResponseSections::CLASS_MAP != 0,
             h.sections & ResponseSections::POINTS != 0,
-        );
+        )
+        .with_source_map(h.sections & ResponseSections::SOURCE_MAP != 0);
         if payload.len() != l.total_len {
             return Err(ProtocolError::new(
                 Status::PayloadSizeMismatch,
@@ -140,6 +143,7 @@ impl<'a> ResponseView<'a> {
             depth_m: cast(&payload[..l.depth_len]),
             class_map: l.class_offset.map(|o| &payload[o..o + l.class_len]),
             points_m: l.points_offset.map(|o| cast(&payload[o..o + l.points_len])),
+            source_map: l.source_offset.map(|o| &payload[o..o + l.source_len]),
         })
     }
 }

@@ -52,6 +52,8 @@ class Completed:
     """H x W uint8 (0 background, 1 diffuse, 2 transparent, 3 specular), if asked and predicted."""
     points: np.ndarray | None
     """N x 3 float32 metres (N = H*W, row-major; x right, y down, z forward), NaN where no depth."""
+    source_map: np.ndarray | None
+    """H x W uint8: 0 the sensor's depth kept, 1 the model's (aligned), 2 a classical fill."""
     timings_us: dict
     """Daemon stage timings plus the client's round trip, in microseconds."""
     request_id: int
@@ -245,6 +247,8 @@ class Client:
         bgr: bool = False,
         want_semantic: bool = False,
         want_points: bool = False,
+        want_source: bool = False,
+        model_only: bool = False,
         copy: bool = False,
     ) -> Completed:
         """Completes one frame.
@@ -254,6 +258,9 @@ class Client:
             metres (ROS 32FC1); 0 / NaN = missing.
         K: 3x3 camera matrix or (fx, fy, cx, cy) in pixels; needed for `want_points`.
         depth_range: (min_m, max_m) or a preset name: transcg, clearpose, dreds, std, auto.
+        want_source: also return the per-pixel source map (`Completed.source_map`).
+        model_only: the network's own depth everywhere instead of the default fusion, which
+            keeps the sensor's depth where it is valid on an opaque surface.
         """
         rgb = np.asarray(rgb)
         depth = np.asarray(depth)
@@ -310,6 +317,10 @@ class Client:
                 h.flags |= p.FLAG_WANT_SEMANTIC
             if want_points:
                 h.flags |= p.FLAG_WANT_POINTS
+            if want_source:
+                h.flags |= p.FLAG_WANT_SOURCE
+            if model_only:
+                h.flags |= p.FLAG_MODEL_ONLY
 
         def write(buf: np.ndarray):
             np.copyto(buf[: width * height * 3].reshape(height, width, 3), rgb)
@@ -329,9 +340,15 @@ class Client:
             response.delete()
             raise rejection(h.status, message)
         w, ht = h.width, h.height
-        class_offset, points_offset, total = p.response_layout(
-            w, ht, bool(h.sections & p.SECTION_CLASS_MAP), bool(h.sections & p.SECTION_POINTS)
-        )
+        has_class = bool(h.sections & p.SECTION_CLASS_MAP)
+        has_points = bool(h.sections & p.SECTION_POINTS)
+        if h.sections & p.SECTION_SOURCE_MAP:
+            class_offset, points_offset, source_offset, total = p.response_layout(
+                w, ht, has_class, has_points, source=True
+            )
+        else:
+            class_offset, points_offset, total = p.response_layout(w, ht, has_class, has_points)
+            source_offset = None
         buf = _view(response.payload_ptr, total)
         depth = buf[: w * ht * 4].view(np.float32).reshape(ht, w)
         class_map = None if class_offset is None else buf[class_offset : class_offset + w * ht].reshape(ht, w)
@@ -340,11 +357,15 @@ class Client:
             if points_offset is None
             else buf[points_offset : points_offset + w * ht * 12].view(np.float32).reshape(w * ht, 3)
         )
+        source_map = (
+            None if source_offset is None else buf[source_offset : source_offset + w * ht].reshape(ht, w)
+        )
         t = h.timings
         result = Completed(
             depth=depth,
             class_map=class_map,
             points=points,
+            source_map=source_map,
             timings_us=dict(
                 queue_wait=t.queue_wait_us,
                 preprocess=t.preprocess_us,
@@ -360,6 +381,7 @@ class Client:
             result.depth = depth.copy()
             result.class_map = None if class_map is None else class_map.copy()
             result.points = None if points is None else points.copy()
+            result.source_map = None if source_map is None else source_map.copy()
             result.release()
         return result
 

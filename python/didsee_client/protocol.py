@@ -23,11 +23,18 @@ DEPTH_F32_METRES = 2
 FLAG_WANT_SEMANTIC = 0x1
 FLAG_WANT_POINTS = 0x2
 FLAG_HAS_INTRINSICS = 0x4
+FLAG_MODEL_ONLY = 0x8
+FLAG_WANT_SOURCE = 0x10
 
 SECTION_DEPTH = 0x1
 SECTION_CLASS_MAP = 0x2
 SECTION_POINTS = 0x4
 SECTION_JSON = 0x8
+SECTION_SOURCE_MAP = 0x10
+
+SOURCE_SENSOR = 0
+SOURCE_MODEL = 1
+SOURCE_FILL = 2
 
 RANGE_PRESETS = {"auto": 0, "explicit": 1, "transcg": 2, "clearpose": 3, "dreds": 4, "std": 5}
 
@@ -132,8 +139,9 @@ def request_layout(width: int, height: int, depth_encoding: int):
     return depth_offset, depth_len, depth_offset + depth_len
 
 
-def response_layout(width: int, height: int, class_map: bool, points: bool):
-    """(class_offset or None, points_offset or None, total_len) of a response payload."""
+def response_layout(width: int, height: int, class_map: bool, points: bool, source: bool = False):
+    """(class_offset or None, points_offset or None, total_len) of a response payload; with
+    `source`, (class_offset, points_offset, source_offset, total_len)."""
     pixels = width * height
     end = pixels * 4
     class_offset = points_offset = None
@@ -143,4 +151,7 @@ def response_layout(width: int, height: int, class_map: bool, points: bool):
     if points:
         points_offset = align_up(end)
         end = points_offset + pixels * 12
-    return class_offset, points_offset, end
+    if not source:
+        return class_offset, points_offset, end
+    source_offset = align_up(end)
+    return class_offset, points_offset, source_offset, source_offset + pixels

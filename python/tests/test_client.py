@@ -152,3 +152,4 @@ def test_protocol_layout_matches_the_document():
     assert p.ResponseHeader.error_message.offset == 80
     assert p.request_layout(5, 3, p.DEPTH_F32_METRES) == (64, 60, 124)
     assert p.response_layout(5, 3, True, True) == (64, 128, 308)
+    assert p.response_layout(5, 3, True, True, source=True) == (64, 128, 320, 335)

@@ -30,6 +30,8 @@ pub trait Predictor {
 pub struct InProcess {
     name: String,
     backend: Box<dyn Backend>,
+    /// `NAME:model`: the network's own depth, not fused with the sensor.
+    model_only: bool,
 }
 
 impl Predictor for InProcess {
@@ -53,6 +55,7 @@ impl Predictor for InProcess {
             depth_m: input_depth_m,
             range: Some(range),
             want_semantic: want_classes,
+            model_only: self.model_only,
         };
         self.backend
             .complete(&input, out)
@@ -114,15 +117,20 @@ impl Predictor for Daemon {
     }
 }
 
-/// Builds the in-process backend `name`; `model` is the model backend's folder and `device`
-/// where it runs. Every in-process method of `didsee eval` is built here.
+/// Builds the in-process backend `name` (`NAME:model` for its unfused output); `model` is the
+/// model backend's folder and `device` where it runs. Every in-process method of `didsee eval`
+/// is built here.
 pub fn in_process(
     name: &str,
     model: Option<&Path>,
     device: Option<&str>,
 ) -> Result<Box<dyn Predictor>, LabError> {
+    let (base, model_only) = match name.strip_suffix(":model") {
+        Some(base) => (base, true),
+        None => (name, false),
+    };
     let spec = BackendSpec {
-        name: name.to_string(),
+        name: base.to_string(),
         model: model.map(Path::to_path_buf),
         device: device.map(str::to_string),
         ..Default::default()
@@ -131,6 +139,7 @@ pub fn in_process(
     Ok(Box::new(InProcess {
         name: name.to_string(),
         backend,
+        model_only,
     }))
 }
 

@@ -31,6 +31,10 @@ pub struct CompleteArgs {
     /// Also ask for the semantic class map (backends that predict one).
     #[arg(long)]
     semantic: bool,
+    /// fused (default): the sensor's depth where it is valid on an opaque surface, the model's
+    /// (aligned to the sensor) elsewhere; model: the network's own depth at every pixel.
+    #[arg(long, default_value = "fused", value_parser = ["fused", "model"])]
+    output: String,
     /// iceoryx2 service name of the daemon.
     #[arg(long, default_value = DEFAULT_SERVICE)]
     service: String,
@@ -84,6 +88,10 @@ pub fn run(a: CompleteArgs) -> Result<()> {
     if a.semantic {
         frame = frame.with_semantic();
     }
+    if a.output == "model" {
+        frame = frame.with_model_only();
+    }
+    frame = frame.with_source_map();
     if !(a.timeout.is_finite() && a.timeout > 0.0) {
         bail!(
             "--timeout {}: must be a positive number of seconds",
@@ -118,6 +126,9 @@ pub fn write_outputs(out: &Path, done: &Completed, rgb: &[u8]) -> Result<()> {
         h,
         depth_color_image(&done.depth_m, lo, hi),
     )?;
+    if let Some(src) = &done.source_map {
+        write::gray8(&out.join("source.png"), w, h, src.clone())?;
+    }
     let mut points = None;
     if let Some(p) = &done.points_m {
         points = Some(write::ply(&out.join("points.ply"), p, rgb)?);
@@ -129,6 +140,7 @@ pub fn write_outputs(out: &Path, done: &Completed, rgb: &[u8]) -> Result<()> {
         "files": {
             "depth.png": "uint16, 1 unit = 1 mm, 0 = no depth",
             "depth.npy": "float32 metres, shape (height, width), NaN = no depth",
+            "source.png": if done.source_map.is_some() { "uint8 per pixel: 0 sensor depth kept, 1 model depth (aligned to the sensor), 2 classical fill" } else { "not written: the backend reports no source" },
             "depth_color.png": format!("turbo colour map over [{lo:.3}, {hi:.3}] m, black = no depth"),
             "points.ply": if points.is_some() { "binary PLY, float x y z metres (x right, y down, z forward), uchar rgb" } else { "not written: no --intrinsics" },
         },

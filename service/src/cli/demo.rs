@@ -32,8 +32,11 @@ fn report_against_ground_truth(result: &Path, s: &SampleFrame) -> Result<()> {
     let (done_mae, done_n) = mae_mm(&ours, false);
     let (raw_obj, _) = mae_mm(&raw, true);
     let (done_obj, _) = mae_mm(&ours, true);
+    // The completed depth on the pixels the sensor measured: fusion keeps them.
+    let ours_where_raw = |i: usize| raw(i).and(ours(i));
+    let (done_on_raw, _) = mae_mm(&ours_where_raw, false);
     println!(
-        "vs ground truth: raw depth covers {:.1}% of pixels, MAE {raw_mae:.1} mm (objects {raw_obj:.1} mm where it has depth); completed covers {:.1}%, MAE {done_mae:.1} mm (objects {done_obj:.1} mm)",
+        "vs ground truth: raw depth covers {:.1}% of pixels, MAE {raw_mae:.1} mm (objects {raw_obj:.1} mm where it has depth); completed covers {:.1}%, MAE {done_mae:.1} mm (objects {done_obj:.1} mm), {done_on_raw:.1} mm where the raw depth is valid",
         100.0 * raw_n as f64 / gt_m.len() as f64,
         100.0 * done_n as f64 / gt_m.len() as f64,
     );

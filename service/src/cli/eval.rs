@@ -36,6 +36,8 @@ pub struct EvalArgs {
     limit: Option<usize>,
     /// Backend(s) to compare, repeatable or comma-separated: one table row each, plus the raw
     /// input depth as a baseline row. Default: fill (or the daemon's backend with --service).
+    /// `didsee` is the fused output (the sensor's depth where it can be trusted);
+    /// `didsee:model` is the network's own depth everywhere, as the paper evaluates it.
     #[arg(long = "backend", value_delimiter = ',')]
     backends: Vec<String>,
     /// Model folder for --backend didsee.
@@ -134,7 +136,8 @@ fn methods(a: &EvalArgs) -> Result<Vec<Box<dyn Predictor>>> {
     } else {
         a.backends.clone()
     };
-    if a.model.is_some() && !names.iter().any(|n| n == "didsee") {
+    let is_model = |n: &str| n == "didsee" || n == "didsee:model";
+    if a.model.is_some() && !names.iter().any(|n| is_model(n)) {
         bail!("--model is only used by --backend didsee");
     }
     let mut out = Vec::new();
@@ -143,7 +146,7 @@ fn methods(a: &EvalArgs) -> Result<Vec<Box<dyn Predictor>>> {
             bail!("--backend {name} is given twice");
         }
         // One --model serves the didsee row; the classical rows take none.
-        let model = (name == "didsee").then_some(a.model.as_deref()).flatten();
+        let model = is_model(name).then_some(a.model.as_deref()).flatten();
         out.push(predict::in_process(name, model, a.device.as_deref())?);
     }
     Ok(out)

@@ -3,6 +3,7 @@ use std::path::PathBuf;
 use crate::daemon::{serve, DaemonConfig};
 use anyhow::{anyhow, Result};
 use clap::Args;
+use didsee_backends::fusion::FusionSettings;
 use didsee_backends::{build, BackendSpec};
 use didsee_proto::DEFAULT_SERVICE;
 
@@ -27,6 +28,10 @@ pub struct BackendArgs {
     /// cpu, or cuda (needs a binary built with --features cuda).
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Fusion: how far around a region of model depth (pixels) the sensor depth its offset is
+    /// fitted on lies.
+    #[arg(long, default_value_t = FusionSettings::default().ring_px)]
+    pub fusion_ring_px: usize,
 }
 
 impl BackendArgs {
@@ -37,6 +42,10 @@ impl BackendArgs {
             steps: self.steps,
             schedule: self.schedule.clone(),
             device: Some(self.device.clone()),
+            fusion: FusionSettings {
+                ring_px: self.fusion_ring_px,
+                ..FusionSettings::default()
+            },
         }
     }
 }

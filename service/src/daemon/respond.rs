@@ -86,6 +86,14 @@ impl Outcome {
                         &mut out[off..off + layout.points_len],
                         bytemuck::cast_slice(&slot.points_m),
                     );
+                    end = off + layout.points_len;
+                }
+                if let Some(off) = layout.source_offset {
+                    zero(&mut out[end..off]);
+                    write_bytes(
+                        &mut out[off..off + layout.source_len],
+                        &slot.output.source_map,
+                    );
                 }
             }
         }
@@ -229,6 +237,7 @@ pub fn run_batch(
             depth_m: &s.depth_in_m,
             range: j.valid.range,
             want_semantic: j.valid.want_semantic,
+            model_only: j.valid.model_only,
         })
         .collect();
     let t1 = Instant::now();
@@ -289,7 +298,8 @@ fn finish(
         k.organised_cloud(&out.depth_m, w, &mut slot.points_m);
     }
     let out = &slot.output;
-    let layout = ResponseLayout::new(w, ht, has_class, want_points);
+    let has_source = valid.want_source && out.source_map.len() == w * ht;
+    let layout = ResponseLayout::new(w, ht, has_class, want_points).with_source_map(has_source);
     let mut header = base_header(h);
     header.sections = ResponseSections::DEPTH
         | if has_class {
@@ -299,6 +309,11 @@ fn finish(
         }
         | if want_points {
             ResponseSections::POINTS
+        } else {
+            0
+        }
+        | if has_source {
+            ResponseSections::SOURCE_MAP
         } else {
             0
         };

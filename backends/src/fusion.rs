@@ -1,0 +1,244 @@
+//! Sensor-trusting fusion: the sensor's depth wherever it is valid on a surface it measures
+//! well, the network's depth (aligned to the sensor) only where the sensor has no depth or the
+//! class map says the surface is transparent or specular.
+//!
+//! Alignment: each connected region of inserted pixels gets one offset, the median of
+//! `sensor - network` over the kept sensor pixels within `ring_px` of the region, so the
+//! inserted depth meets the sensor's at the seam instead of stepping to the network's scale.
+
+use std::collections::VecDeque;
+
+/// Where a pixel's depth came from (the values of the response's source map).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum DepthSource {
+    /// The sensor's own depth, unchanged.
+    Sensor = 0,
+    /// The network's depth, aligned to the sensor around its region.
+    Model = 1,
+    /// A classical hole fill from the neighbouring sensor depth.
+    Fill = 2,
+}
+
+/// Class ids of the protocol's class map (docs/protocol.md).
+pub const CLASS_TRANSPARENT: u8 = 2;
+pub const CLASS_SPECULAR: u8 = 3;
+
+/// The fusion rule's settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FusionSettings {
+    /// How far around an inserted region (pixels, Chebyshev distance) the kept sensor pixels
+    /// that fit its offset lie.
+    pub ring_px: usize,
+    /// Regions whose ring has fewer kept pixels than this are inserted without an offset.
+    pub min_ring_pixels: usize,
+}
+
+impl Default for FusionSettings {
+    fn default() -> Self {
+        Self {
+            ring_px: 4,
+            min_ring_pixels: 8,
+        }
+    }
+}
+
+/// Whether the sensor is not trusted at pixel `i`: no depth, or a transparent / specular class.
+fn replace(sensor_m: f32, class: Option<u8>) -> bool {
+    !sensor_m.is_finite() || matches!(class, Some(CLASS_TRANSPARENT | CLASS_SPECULAR))
+}
+
+/// Fuses `sensor_m` (NaN = no depth) with `model_m` into `out_m`, and writes the source of
+/// every pixel into `source`. `class_map` (same size) may be empty: then only the sensor's
+/// holes take the network's depth. Returns the number of pixels taken from the network.
+pub fn fuse(
+    sensor_m: &[f32],
+    model_m: &[f32],
+    class_map: &[u8],
+    width: usize,
+    settings: &FusionSettings,
+    out_m: &mut Vec<f32>,
+    source: &mut Vec<u8>,
+) -> usize {
+    let n = sensor_m.len();
+    let height = n.checked_div(width).unwrap_or(0);
+    let class = |i: usize| class_map.get(i).copied();
+    let inserted: Vec<bool> = (0..n).map(|i| replace(sensor_m[i], class(i))).collect();
+
+    // Label the connected regions of inserted pixels (4-neighbourhood).
+    const NONE: u32 = u32::MAX;
+    let mut region = vec![NONE; n];
+    let mut regions = 0u32;
+    let mut queue = VecDeque::new();
+    for start in 0..n {
+        if !inserted[start] || region[start] != NONE {
+            continue;
+        }
+        region[start] = regions;
+        queue.push_back(start);
+        while let Some(i) = queue.pop_front() {
+            let (x, y) = (i % width, i / width);
+            let mut visit = |j: usize| {
+                if inserted[j] && region[j] == NONE {
+                    region[j] = regions;
+                    queue.push_back(j);
+                }
+            };
+            if x > 0 {
+                visit(i - 1);
+            }
+            if x + 1 < width {
+                visit(i + 1);
+            }
+            if y > 0 {
+                visit(i - width);
+            }
+            if y + 1 < height {
+                visit(i + width);
+            }
+        }
+        regions += 1;
+    }
+
+    // Give each kept pixel within `ring_px` of a region the nearest region's label, by a
+    // breadth-first sweep from all regions at once (8-neighbourhood = Chebyshev distance).
+    let mut ring = vec![NONE; n];
+    let mut dist = vec![u32::MAX; n];
+    let mut queue: VecDeque<usize> = (0..n).filter(|&i| inserted[i]).collect();
+    for &i in &queue {
+        dist[i] = 0;
+    }
+    while let Some(i) = queue.pop_front() {
+        let d = dist[i];
+        if d as usize >= settings.ring_px {
+            continue;
+        }
+        let label = if inserted[i] { region[i] } else { ring[i] };
+        let (x, y) = ((i % width) as isize, (i / width) as isize);
+        for (dx, dy) in [
+            (-1, -1),
+            (0, -1),
+            (1, -1),
+            (-1, 0),
+            (1, 0),
+            (-1, 1),
+            (0, 1),
+            (1, 1),
+        ] {
+            let (nx, ny) = (x + dx, y + dy);
+            if nx < 0 || ny < 0 || nx >= width as isize || ny >= height as isize {
+                continue;
+            }
+            let j = ny as usize * width + nx as usize;
+            if !inserted[j] && dist[j] == u32::MAX {
+                dist[j] = d + 1;
+                ring[j] = label;
+                queue.push_back(j);
+            }
+        }
+    }
+    let mut residuals: Vec<Vec<f32>> = vec![Vec::new(); regions as usize];
+    for i in 0..n {
+        if ring[i] != NONE && model_m[i].is_finite() {
+            residuals[ring[i] as usize].push(sensor_m[i] - model_m[i]);
+        }
+    }
+    let offsets: Vec<f32> = residuals
+        .into_iter()
+        .map(|mut r| {
+            if r.len() < settings.min_ring_pixels.max(1) {
+                return 0.0;
+            }
+            let mid = r.len() / 2;
+            *r.select_nth_unstable_by(mid, f32::total_cmp).1
+        })
+        .collect();
+
+    out_m.clear();
+    source.clear();
+    let mut taken = 0;
+    for i in 0..n {
+        if inserted[i] {
+            taken += 1;
+            out_m.push(model_m[i] + offsets[region[i] as usize]);
+            source.push(DepthSource::Model as u8);
+        } else {
+            out_m.push(sensor_m[i]);
+            source.push(DepthSource::Sensor as u8);
+        }
+    }
+    taken
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn valid_lambertian_pixels_keep_the_sensor_depth_exactly() {
+        let nan = f32::NAN;
+        let sensor = [1.0, 1.1, nan, 1.3, 1.4, 1.5];
+        let model = [0.5; 6];
+        let classes = [0, 1, 0, 2, 0, 3];
+        let (mut out, mut src) = (Vec::new(), Vec::new());
+        let taken = fuse(
+            &sensor,
+            &model,
+            &classes,
+            3,
+            &FusionSettings::default(),
+            &mut out,
+            &mut src,
+        );
+        assert_eq!(taken, 3);
+        assert_eq!((out[0], out[1], out[4]), (1.0, 1.1, 1.4));
+        assert_eq!(src, vec![0, 0, 1, 1, 0, 1]);
+    }
+
+    #[test]
+    fn an_inserted_region_is_shifted_to_meet_the_sensor_around_it() {
+        // 9x9 plane at 2.0 m with a 3x3 hole; the network says 1.5 m everywhere (wrong scale).
+        let w = 9;
+        let mut sensor = vec![2.0f32; w * w];
+        for y in 3..6 {
+            for x in 3..6 {
+                sensor[y * w + x] = f32::NAN;
+            }
+        }
+        let model = vec![1.5f32; w * w];
+        let (mut out, mut src) = (Vec::new(), Vec::new());
+        fuse(
+            &sensor,
+            &model,
+            &[],
+            w,
+            &FusionSettings::default(),
+            &mut out,
+            &mut src,
+        );
+        assert!(out.iter().all(|&d| (d - 2.0).abs() < 1e-6), "{out:?}");
+        assert_eq!(src.iter().filter(|&&s| s == 1).count(), 9);
+    }
+
+    #[test]
+    fn each_region_gets_its_own_offset_and_a_lone_region_none() {
+        // Two holes on a 1 x 12 row: left surface at 1 m, right at 3 m; network off by -0.5.
+        let nan = f32::NAN;
+        let sensor = [1.0, 1.0, nan, 1.0, 1.0, 1.0, 3.0, 3.0, 3.0, nan, 3.0, 3.0];
+        let model: Vec<f32> = sensor
+            .iter()
+            .map(|d| if d.is_nan() { 0.0 } else { d - 0.5 })
+            .collect();
+        let settings = FusionSettings {
+            ring_px: 2,
+            min_ring_pixels: 2,
+        };
+        let (mut out, mut src) = (Vec::new(), Vec::new());
+        fuse(&sensor, &model, &[], 12, &settings, &mut out, &mut src);
+        assert_eq!(out[2], 0.5);
+        assert_eq!(out[9], 0.5);
+        // No sensor pixel at all: the network's depth as it is.
+        fuse(&[nan; 4], &[0.7; 4], &[], 2, &settings, &mut out, &mut src);
+        assert_eq!(out, vec![0.7; 4]);
+    }
+}
