@@ -54,6 +54,7 @@ mod tests {
     #[test]
     fn need_grows_with_clients_and_size() {
         assert!(bytes_needed(8, 640, 480) > bytes_needed(1, 640, 480));
-        assert_eq!(bytes_needed(1, 1, 1), 2 * ((64 + 4) + (128 + 12)));
+        // Response: depth 4 B, class map at 64, points at 128 (12 B), source map at 192 (1 B).
+        assert_eq!(bytes_needed(1, 1, 1), 2 * ((64 + 4) + (192 + 1)));
     }
 }
