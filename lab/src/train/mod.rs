@@ -41,6 +41,22 @@ pub struct LoopConfig {
 }
 
 impl LoopConfig {
+    /// AdamW over `vars` with this run's learning rate and weight decay.
+    pub fn optimiser(
+        &self,
+        vars: &[(String, candle_core::Var)],
+    ) -> Result<didsee_model::train::optim::AdamW, LabError> {
+        let config = didsee_model::train::optim::AdamWConfig {
+            lr: self.lr,
+            weight_decay: self.weight_decay,
+            ..Default::default()
+        };
+        Ok(didsee_model::train::optim::AdamW::new(
+            vars.to_vec(),
+            config,
+        )?)
+    }
+
     pub fn check(&self) -> Result<(), LabError> {
         if self.steps == 0
             || self.batch == 0

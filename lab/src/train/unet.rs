@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use candle_core::Device;
 use didsee_model::folder::ModelSource;
 use didsee_model::train::named_vars;
-use didsee_model::train::optim::{AdamW, AdamWConfig};
+use didsee_model::train::optim::AdamW;
 use didsee_model::train::unet::UNetTrainer;
 use didsee_proto::DepthRange;
 
@@ -144,14 +144,7 @@ pub fn train_unet(cfg: &LoopConfig, unet: &UNetConfig) -> Result<PathBuf, LabErr
     pb.finish_and_clear();
     check_crop(cfg.crop, (data.width, data.height)).map_err(LabError::Options)?;
     let vars = named_vars(&trainer.varmap)?;
-    let mut opt = AdamW::new(
-        vars.clone(),
-        AdamWConfig {
-            lr: cfg.lr,
-            weight_decay: cfg.weight_decay,
-            ..Default::default()
-        },
-    )?;
+    let mut opt = cfg.optimiser(&vars)?;
     if state.step > 0 {
         opt.load(&source_dir.join("optimizer.safetensors"), state.step)?;
     }

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{Device, Tensor};
 use didsee_model::folder::ModelSource;
 use didsee_model::train::named_vars;
-use didsee_model::train::optim::{AdamW, AdamWConfig};
+use didsee_model::train::optim::AdamW;
 use didsee_model::train::vae::VaeTrainer;
 use didsee_proto::DepthRange;
 
@@ -103,7 +103,7 @@ impl TrainTask for VaeTask {
 pub fn train_vae(cfg: &LoopConfig, vae: &VaeConfig) -> Result<PathBuf, LabError> {
     cfg.check()?;
     let device = Device::Cpu;
-    let (trainer, mut state, resumed_from) = match resume_point(&cfg.out, cfg.resume)? {
+    let (mut trainer, mut state, resumed_from) = match resume_point(&cfg.out, cfg.resume)? {
         Some((dir, state)) => (
             VaeTrainer::load(ModelSource::Dir(&dir), &device)?,
             state,
@@ -130,7 +130,6 @@ pub fn train_vae(cfg: &LoopConfig, vae: &VaeConfig) -> Result<PathBuf, LabError>
             )
         }
     };
-    let mut trainer = trainer;
     trainer.kl_weight = vae.kl_weight;
     let factor = trainer.vae.config.downsampling_factor();
     let dataset = crate::data::open(&cfg.dataset, &cfg.data, &OpenOptions::default())?;
@@ -141,14 +140,7 @@ pub fn train_vae(cfg: &LoopConfig, vae: &VaeConfig) -> Result<PathBuf, LabError>
     pb.finish_and_clear();
     check_crop(cfg.crop, (data.width, data.height)).map_err(LabError::Options)?;
     let vars = named_vars(&trainer.varmap)?;
-    let mut opt = AdamW::new(
-        vars.clone(),
-        AdamWConfig {
-            lr: cfg.lr,
-            weight_decay: cfg.weight_decay,
-            ..Default::default()
-        },
-    )?;
+    let mut opt = cfg.optimiser(&vars)?;
     if let Some(dir) = &resumed_from {
         opt.load(&dir.join("optimizer.safetensors"), state.step)?;
     }
