@@ -1,9 +1,11 @@
 //! How well a model's autoencoder alone reproduces ground-truth depth: every frame's GT depth
 //! is normalised by the range, encoded, decoded and compared with itself. This is the floor
 //! under the model's accuracy (the UNet's prediction goes through the same decoder), reported
-//! on the object mask and on all pixels with valid GT.
+//! on the object mask and on all pixels with valid GT. The same for the class map: each frame's
+//! GT class map as a palette image, encoded, decoded and read back by nearest palette colour,
+//! with the per-class IoU that is the ceiling of the model's class map.
 //!
-//!     cargo run --release -p didsee-service --example vae_round_trip -- DATA [N] [MODEL_DIR]
+//!     cargo run --release -p didsee-lab --example vae_round_trip -- DATA [N] [MODEL_DIR]
 //!
 //! DATA is a `didsee synth` folder; MODEL_DIR defaults to the embedded model.
 
@@ -12,6 +14,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use didsee_lab::data as datasets;
+use didsee_lab::eval::metrics::ClassMetrics;
 use didsee_model::folder::ModelSource;
 use didsee_model::pipeline::{DidSee, LoadOptions};
 
@@ -59,6 +62,8 @@ fn main() -> Result<()> {
     let [lo, hi] = model.config.default_range_m;
     let dataset = datasets::open("synthetic", &data, &datasets::OpenOptions::default())?;
     let (mut object, mut all) = (Errors::default(), Errors::default());
+    let palette = model.config.palette.clone();
+    let mut classes = ClassMetrics::new(palette.len());
     for i in 0..limit.min(dataset.len()) {
         let s = dataset.load(i)?;
         let valid = |d: f32| d.is_finite() && (lo..=hi).contains(&d);
@@ -86,8 +91,30 @@ fn main() -> Result<()> {
                 object.add(e);
             }
         }
+        if let Some(truth) = &s.class_map {
+            let pixels = s.width * s.height;
+            let mut chw = vec![0f32; 3 * pixels];
+            for (i, &c) in truth.iter().enumerate() {
+                let colour = palette.get(c as usize).copied().unwrap_or([0, 0, 0]);
+                for (j, v) in colour.iter().enumerate() {
+                    chw[j * pixels + i] = f32::from(*v) / 255.0 * 2.0 - 1.0;
+                }
+            }
+            let image = Tensor::from_vec(chw, (1, 3, s.height, s.width), &dev)?;
+            let decoded = model.decode(&model.encode(&image)?)?.flatten_all()?;
+            let predicted = model.nearest_palette(&decoded.to_vec1::<f32>()?, pixels);
+            classes.add(&predicted, truth);
+        }
     }
     println!("{}", object.line("object pixels"));
+    let names = datasets::CLASS_NAMES;
+    for (k, iou) in classes.iou().iter().enumerate() {
+        let name = names.get(k).copied().unwrap_or("?");
+        match iou {
+            Some(v) => println!("palette round trip IoU {name}: {v:.3}"),
+            None => println!("palette round trip IoU {name}: no pixels"),
+        }
+    }
     println!("{}", all.line("all valid-GT pixels"));
     Ok(())
 }

@@ -378,7 +378,7 @@ impl DidSee {
     }
 
     /// Class of each pixel of a decoded [3, H*W] image: the nearest palette colour.
-    fn nearest_palette(&self, chw: &[f32], pixels: usize) -> Vec<u8> {
+    pub fn nearest_palette(&self, chw: &[f32], pixels: usize) -> Vec<u8> {
         let palette: Vec<[f32; 3]> = self
             .config
             .palette
