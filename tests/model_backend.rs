@@ -163,3 +163,62 @@ fn default_daemon_serves_the_embedded_model() {
     let status = client.status().unwrap();
     assert!(status.backend.contains("embedded"), "{}", status.backend);
 }
+
+/// A real 640x480 OpenNI2 frame (an office bookshelf at 1.7-2.5 m, no glass; see
+/// tests/fixtures/openni-bookshelf/README.md) through `didsee complete` with default settings
+/// against the default daemon: the sensor's depth survives, every hole is filled, and nothing is
+/// clipped into the model's 0.3-1.5 m training range.
+#[test]
+fn real_openni_frame_keeps_the_sensor_depth_and_fills_every_hole() {
+    use didsee_lab::io::read::{depth_file, depth_u16, DepthFile};
+    let fixture = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/openni-bookshelf");
+    let service = unique_service("openni");
+    let mut cmd = std::process::Command::new(didsee_bin());
+    cmd.args(["serve", "--service", &service]);
+    cmd.env("DIDSEE_LOG", "warn");
+    let daemon = Proc::spawn(cmd);
+    daemon.expect_line("didsee: ready", std::time::Duration::from_secs(60));
+    let out = std::env::temp_dir().join(format!("didsee-openni-{}", std::process::id()));
+    let status = std::process::Command::new(didsee_bin())
+        .args(["complete", "--rgb"])
+        .arg(fixture.join("rgb.png"))
+        .arg("--depth")
+        .arg(fixture.join("depth_mm.png"))
+        .args(["--intrinsics", "572.883,542.740,314.649,240.160"])
+        .args(["--service", &service, "--out"])
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let (_, _, raw_mm) = depth_u16(&fixture.join("depth_mm.png")).unwrap();
+    let (w, h, done) = depth_file(&out.join("depth.npy")).unwrap();
+    assert_eq!((w, h), (640, 480));
+    let DepthFile::F32Metres(done) = done else {
+        panic!("depth.npy holds float32 metres")
+    };
+    let (mut valid, mut changed) = (0usize, 0usize);
+    for (&mm, &d) in raw_mm.iter().zip(&done) {
+        assert!(d.is_finite() && d > 0.0, "a hole was left unfilled");
+        if mm > 0 {
+            valid += 1;
+            if (d - f32::from(mm) * 0.001).abs() > 0.01 {
+                changed += 1;
+            }
+        }
+    }
+    let changed_pct = 100.0 * changed as f64 / valid as f64;
+    assert!(
+        changed_pct <= 2.0,
+        "{changed_pct:.2} % of the valid sensor pixels moved by > 1 cm"
+    );
+    assert!(
+        done.iter().any(|&d| d > 2.0),
+        "depth was clipped into the training range"
+    );
+    let summary = std::fs::read_to_string(out.join("summary.json")).unwrap();
+    assert!(
+        summary.contains("\"points\": 307200"),
+        "every pixel has a point: {summary}"
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}
