@@ -57,8 +57,9 @@ fn transcg_eval_writes_every_report_file() {
     assert_eq!(vis.len(), 2 * 2, "two samples x two backends");
     let (width, height, _) =
         didsee_lab::io::read::rgb8(&out.path().join("vis/0000_scene1-0-d435_fill.png")).unwrap();
-    // Five 320-pixel panels with 2-pixel gaps, colour bars below.
-    assert_eq!(width, 5 * 320 + 4 * 2);
+    // Six 320-pixel panels (fill reports where its depth came from) with 2-pixel gaps, colour
+    // bars below.
+    assert_eq!(width, 6 * 320 + 5 * 2);
     assert!(height > 240);
 }
 

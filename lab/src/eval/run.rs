@@ -202,6 +202,7 @@ pub fn evaluate(
                     &sample,
                     &input_m,
                     &out.depth_m,
+                    &out.source_map,
                     &all,
                     range,
                 )?;

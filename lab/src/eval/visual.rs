@@ -112,24 +112,31 @@ fn depth_colour(d: f32, range: DepthRange) -> [u8; 3] {
     }
 }
 
-/// Writes the five panels for one sample and one method. Depth panels share the turbo map over
-/// the dataset's range (black = no depth); the error panel maps |p - g| over
-/// [0, ERROR_BAR_MAX_M] on valid-GT pixels (a missing prediction counts as 0 m, as in the
-/// metrics), black where GT is invalid.
+/// Colours of the source panel: the sensor's depth grey, the model's orange, a fill's cyan.
+pub const SOURCE_COLOURS: [[u8; 3]; 3] = [[128, 128, 128], [255, 140, 0], [0, 200, 255]];
+
+/// Writes the panels for one sample and one method: RGB, raw, prediction, GT, error, and the
+/// source map when the method gave one (`source_map` of `width * height`, else empty). Depth
+/// panels share the turbo map over the dataset's range (black = no depth); the error panel maps
+/// |p - g| over [0, ERROR_BAR_MAX_M] on valid-GT pixels (a missing prediction counts as 0 m, as
+/// in the metrics), black where GT is invalid; the source panel uses [`SOURCE_COLOURS`].
 pub fn side_by_side(
     path: &Path,
     sample: &Sample,
     input_m: &[f32],
     pred_m: &[f32],
+    source_map: &[u8],
     valid_gt: &[bool],
     range: DepthRange,
 ) -> Result<(), LabError> {
     let (w, h) = (sample.width, sample.height);
+    let with_source = source_map.len() == w * h;
+    let panels = if with_source { 6 } else { 5 };
     let scale = if w >= 160 { 2 } else { 1 };
     let bar_h = (h / 16).max(4);
     let label_h = 5 * scale + 4;
     let mut c = Canvas {
-        w: 5 * w + 4 * GAP_PX,
+        w: panels * w + (panels - 1) * GAP_PX,
         h: h + GAP_PX + bar_h + label_h,
         px: Vec::new(),
     };
@@ -162,6 +169,10 @@ pub fn side_by_side(
             turbo((p - g).abs() / ERROR_BAR_MAX_M)
         });
     c.panel(x(4), w, h, err);
+    if with_source {
+        let colour = |&s: &u8| SOURCE_COLOURS.get(s as usize).copied().unwrap_or([0; 3]);
+        c.panel(x(5), w, h, source_map.iter().map(colour));
+    }
     let y = h + GAP_PX;
     let lo = format!("{:.2}", range.min_m);
     let hi = format!("{:.2} m", range.max_m);
