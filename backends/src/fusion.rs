@@ -32,6 +32,12 @@ pub struct FusionSettings {
     pub ring_px: usize,
     /// Regions whose ring has fewer kept pixels than this are inserted without an offset.
     pub min_ring_pixels: usize,
+    /// How much closer (distance in the decoded class image, whose palette colours span
+    /// [-1, 1] per channel: black to green is 2) a pixel's colour must be to a transparent
+    /// or specular colour than to a background or diffuse one before the sensor's depth
+    /// there is replaced. 0 follows the class map; more keeps the sensor where the class
+    /// map is unsure; less replaces it where the class map is unsure.
+    pub class_margin: f32,
 }
 
 impl Default for FusionSettings {
@@ -39,22 +45,55 @@ impl Default for FusionSettings {
         Self {
             ring_px: 4,
             min_ring_pixels: 8,
+            class_margin: 0.0,
         }
     }
 }
 
-/// Whether the sensor is not trusted at pixel `i`: no depth, or a transparent / specular class.
-fn replace(sensor_m: f32, class: Option<u8>) -> bool {
-    !sensor_m.is_finite() || matches!(class, Some(CLASS_TRANSPARENT | CLASS_SPECULAR))
+/// Whether a class id is a surface the sensor measures badly.
+pub fn is_untrusted_class(class: u8) -> bool {
+    matches!(class, CLASS_TRANSPARENT | CLASS_SPECULAR)
+}
+
+/// Per pixel of a decoded class image (`[3, H*W]`, [-1, 1]), whether it shows a transparent
+/// or specular surface by at least `margin` (see [`FusionSettings::class_margin`]).
+/// `palette[k]` is the colour of class id `k`.
+pub fn untrusted_surfaces(semantic_chw: &[f32], palette: &[[u8; 3]], margin: f32) -> Vec<bool> {
+    let pixels = semantic_chw.len() / 3;
+    let colours: Vec<(bool, [f32; 3])> = palette
+        .iter()
+        .enumerate()
+        .map(|(k, c)| {
+            let untrusted = u8::try_from(k).is_ok_and(is_untrusted_class);
+            (untrusted, c.map(|v| f32::from(v) / 255.0 * 2.0 - 1.0))
+        })
+        .collect();
+    (0..pixels)
+        .map(|i| {
+            let px = [0, 1, 2].map(|j| semantic_chw[j * pixels + i]);
+            let (mut to_untrusted, mut to_trusted) = (f32::INFINITY, f32::INFINITY);
+            for (untrusted, c) in &colours {
+                let d = (0..3).map(|j| (px[j] - c[j]).powi(2)).sum::<f32>().sqrt();
+                let best = if *untrusted {
+                    &mut to_untrusted
+                } else {
+                    &mut to_trusted
+                };
+                *best = best.min(d);
+            }
+            to_untrusted + margin < to_trusted
+        })
+        .collect()
 }
 
 /// Fuses `sensor_m` (NaN = no depth) with `model_m` into `out_m`, and writes the source of
-/// every pixel into `source`. `class_map` (same size) may be empty: then only the sensor's
-/// holes take the network's depth. Returns the number of pixels taken from the network.
+/// every pixel into `source`. `untrusted` (same size: the surfaces the sensor measures badly)
+/// may be empty: then only the sensor's holes take the network's depth. Returns the number
+/// of pixels taken from the network.
 pub fn fuse(
     sensor_m: &[f32],
     model_m: &[f32],
-    class_map: &[u8],
+    untrusted: &[bool],
     width: usize,
     settings: &FusionSettings,
     out_m: &mut Vec<f32>,
@@ -62,8 +101,9 @@ pub fn fuse(
 ) -> usize {
     let n = sensor_m.len();
     let height = n.checked_div(width).unwrap_or(0);
-    let class = |i: usize| class_map.get(i).copied();
-    let inserted: Vec<bool> = (0..n).map(|i| replace(sensor_m[i], class(i))).collect();
+    let inserted: Vec<bool> = (0..n)
+        .map(|i| !sensor_m[i].is_finite() || untrusted.get(i).copied().unwrap_or(false))
+        .collect();
 
     // Label the connected regions of inserted pixels (4-neighbourhood).
     const NONE: u32 = u32::MAX;
@@ -179,7 +219,7 @@ mod tests {
         let nan = f32::NAN;
         let sensor = [1.0, 1.1, nan, 1.3, 1.4, 1.5];
         let model = [0.5; 6];
-        let classes = [0, 1, 0, 2, 0, 3];
+        let classes: Vec<bool> = [0, 1, 0, 2, 0, 3].map(is_untrusted_class).to_vec();
         let (mut out, mut src) = (Vec::new(), Vec::new());
         let taken = fuse(
             &sensor,
@@ -232,6 +272,7 @@ mod tests {
         let settings = FusionSettings {
             ring_px: 2,
             min_ring_pixels: 2,
+            ..FusionSettings::default()
         };
         let (mut out, mut src) = (Vec::new(), Vec::new());
         fuse(&sensor, &model, &[], 12, &settings, &mut out, &mut src);
@@ -240,5 +281,32 @@ mod tests {
         // No sensor pixel at all: the network's depth as it is.
         fuse(&[nan; 4], &[0.7; 4], &[], 2, &settings, &mut out, &mut src);
         assert_eq!(out, vec![0.7; 4]);
+    }
+
+    #[test]
+    fn the_class_margin_decides_how_sure_the_class_image_must_be() {
+        let palette = [[0, 0, 0], [255, 0, 255], [0, 255, 0], [255, 255, 0]];
+        // Channel planes of three pixels in [-1, 1]: pure green; a dark green a little nearer
+        // black than green; black.
+        let (r, g, b) = ([-1.0, -1.0, -1.0], [1.0, -0.2, -1.0], [-1.0, -1.0, -1.0]);
+        let chw: Vec<f32> = [r, g, b].concat();
+        // Distances of pixel 1 (-1, -0.2, -1): 0.8 to black, 1.2 to green.
+        assert_eq!(
+            untrusted_surfaces(&chw, &palette, 0.0),
+            [true, false, false]
+        );
+        assert_eq!(
+            untrusted_surfaces(&chw, &palette, -0.5),
+            [true, true, false]
+        );
+        // Pure green is 2 from black: a margin of 2 or more never replaces the sensor.
+        assert_eq!(
+            untrusted_surfaces(&chw, &palette, 2.0),
+            [false, false, false]
+        );
+        assert_eq!(
+            untrusted_surfaces(&chw, &palette, 1.9),
+            [true, false, false]
+        );
     }
 }

@@ -14,7 +14,7 @@ use tracing::info;
 use crate::backend::{Backend, BackendError, BackendInput, BackendOutput};
 use crate::embedded;
 use crate::fill::fill_nearest_depth;
-use crate::fusion::{fuse, DepthSource, FusionSettings};
+use crate::fusion::{fuse, is_untrusted_class, untrusted_surfaces, DepthSource, FusionSettings};
 use crate::registry::BackendSpec;
 
 pub struct ModelBackend {
@@ -212,6 +212,12 @@ impl Backend for ModelBackend {
             .zip(inputs.iter().zip(&prepared))
         {
             let class_map = result.class_map.unwrap_or_default();
+            let untrusted = match &result.semantic_rgb {
+                Some(image) => {
+                    untrusted_surfaces(image, &self.model.config.palette, self.fusion.class_margin)
+                }
+                None => class_map.iter().map(|&c| is_untrusted_class(c)).collect(),
+            };
             if input.model_only {
                 out.depth_m = result.depth_m;
                 out.source_map
@@ -220,7 +226,7 @@ impl Backend for ModelBackend {
                 fuse(
                     input.depth_m,
                     &result.depth_m,
-                    &class_map,
+                    &untrusted,
                     input.width,
                     &self.fusion,
                     &mut out.depth_m,
