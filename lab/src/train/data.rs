@@ -42,6 +42,10 @@ pub struct TrainingSet {
     /// percent of a tabletop frame, and with equal weights a small model learns the table and
     /// paints every object as background.
     pub object_weight: f32,
+    /// The semantic term's own weight of object pixels, when it differs from
+    /// `object_weight`: the class map has a few percent of object pixels per class, and a
+    /// weight that balances the depth term still lets it settle on background everywhere.
+    pub semantic_object_weight: Option<f32>,
     /// Probability that a crop is placed so it holds a transparent or specular pixel (drawn
     /// uniformly from the frame's; frames without any fall back to a uniform crop). 0 is the
     /// paper's uniform random crop; with small crops most would otherwise hold no such object.
@@ -158,6 +162,7 @@ impl TrainingSet {
                 .map(|c| c.map(|v| v as f32 / 255.0 * 2.0 - 1.0))
                 .collect(),
             object_weight: 1.0,
+            semantic_object_weight: None,
             object_crops: 0.0,
         })
     }
@@ -211,7 +216,10 @@ impl TrainingSet {
                     let class = f.class[src];
                     let colour = self.palette[class as usize];
                     let weight = if class >= 1 { self.object_weight } else { 1.0 };
-                    sem_weight[b * px + dst] = weight;
+                    sem_weight[b * px + dst] = match self.semantic_object_weight {
+                        Some(w) if class >= 1 => w,
+                        _ => weight,
+                    };
                     if class >= FIRST_NON_LAMBERTIAN_CLASS {
                         non_lambertian[b * px + dst] = 1.0;
                     }
@@ -354,6 +362,16 @@ mod tests {
             objects > 0,
             "the crops hold object pixels with ground truth"
         );
+        // The semantic term's own object weight leaves the depth term's weights alone.
+        set.semantic_object_weight = Some(20.0);
+        let own = draw(&set);
+        assert_eq!(values(&own.depth_valid), wv);
+        let expect: Vec<f32> = ws
+            .iter()
+            .map(|&w| if w > 1.0 { 20.0 } else { 1.0 })
+            .collect();
+        assert_eq!(values(&own.semantic_valid), expect);
+        set.semantic_object_weight = None;
         // The autoencoder's images do not depend on the loss weights.
         let vae = |set: &TrainingSet| {
             let (images, non_lambertian) = set

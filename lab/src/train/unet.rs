@@ -29,6 +29,8 @@ pub struct UNetConfig {
     pub semantic_weight: f64,
     /// Loss weight of object pixels against background (the paper: 1).
     pub object_weight: f32,
+    /// The semantic term's weight of object pixels, when not `object_weight`.
+    pub semantic_object_weight: Option<f32>,
     /// Weight of the per-image object RMSE term (the paper: 0).
     pub object_rmse_weight: f64,
     /// Probability that a crop is placed on a transparent or specular pixel (the paper: 0).
@@ -140,6 +142,7 @@ pub fn train_unet(cfg: &LoopConfig, unet: &UNetConfig) -> Result<PathBuf, LabErr
         &pb,
     )?;
     data.object_weight = unet.object_weight;
+    data.semantic_object_weight = unet.semantic_object_weight;
     data.object_crops = unet.object_crops;
     pb.finish_and_clear();
     check_crop(cfg.crop, (data.width, data.height)).map_err(LabError::Options)?;

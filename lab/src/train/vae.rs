@@ -34,6 +34,8 @@ pub struct VaeConfig {
     pub output_weight: f32,
     /// Reconstruction weight of the RGB images' transparent and specular pixels.
     pub rgb_object_weight: f32,
+    /// Reconstruction weight of the palette images' object pixels (class id >= 1).
+    pub palette_object_weight: f32,
     /// Probability that a crop is placed on a transparent or specular pixel.
     pub object_crops: f32,
 }
@@ -46,16 +48,28 @@ struct VaeTask {
     /// One weight per image of [rgb; gt depth; input depth; palette], `batch` images each.
     image_weights: Tensor,
     rgb_object_weight: f32,
+    palette_object_weight: f32,
     device: Device,
 }
 
 impl VaeTask {
     /// Per-pixel weights: the image's weight, times rgb_object_weight on the RGB images'
-    /// transparent and specular pixels.
-    fn pixel_weights(&self, non_lambertian: &Tensor) -> Result<Tensor, LabError> {
+    /// transparent and specular pixels and palette_object_weight on the palette images'
+    /// object pixels. Objects are a few percent of a frame: unweighted, a decoder that
+    /// paints every palette image black loses almost nothing, and the class map it decodes
+    /// is background everywhere.
+    fn pixel_weights(&self, images: &Tensor, non_lambertian: &Tensor) -> Result<Tensor, LabError> {
+        let n = self.batch;
         let rgb = ((non_lambertian * f64::from(self.rgb_object_weight - 1.0))? + 1.0)?;
-        let rest = Tensor::ones_like(non_lambertian)?.repeat((3, 1, 1, 1))?;
-        Ok(Tensor::cat(&[&rgb, &rest], 0)?.broadcast_mul(&self.image_weights)?)
+        let depths = Tensor::ones_like(non_lambertian)?.repeat((2, 1, 1, 1))?;
+        // Palette black (-1 in every channel) is background; any lit channel is an object.
+        let objects = images
+            .narrow(0, 3 * n, n)?
+            .max_keepdim(1)?
+            .gt(-0.9f64)?
+            .to_dtype(candle_core::DType::F32)?;
+        let palette = ((objects * f64::from(self.palette_object_weight - 1.0))? + 1.0)?;
+        Ok(Tensor::cat(&[&rgb, &depths, &palette], 0)?.broadcast_mul(&self.image_weights)?)
     }
 }
 
@@ -73,7 +87,7 @@ impl TrainTask for VaeTask {
             self.crop.0 / factor,
         );
         let noise = Tensor::randn(0f32, 1f32, shape, &self.device)?;
-        let weights = self.pixel_weights(&non_lambertian)?;
+        let weights = self.pixel_weights(&images, &non_lambertian)?;
         let l = self
             .trainer
             .pixel_weighted_losses(&images, &noise, &weights)?;
@@ -168,6 +182,7 @@ pub fn train_vae(cfg: &LoopConfig, vae: &VaeConfig) -> Result<PathBuf, LabError>
         crop: cfg.crop,
         image_weights,
         rgb_object_weight: vae.rgb_object_weight,
+        palette_object_weight: vae.palette_object_weight,
         device: device.clone(),
     };
     train_loop(cfg, &mut task, &mut opt, &mut state, &vars, "train-vae")?;

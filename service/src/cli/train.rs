@@ -88,6 +88,11 @@ pub struct TrainArgs {
     /// paper: 1). The logged losses are the weighted means.
     #[arg(long, default_value_t = 1.0, value_parser = positive_weight)]
     object_weight: f32,
+    /// Loss weight of object pixels in the semantic term alone (default: --object-weight).
+    /// Each object class is a few percent of a frame; a class map trained with the depth
+    /// term's weight can settle on background everywhere.
+    #[arg(long, value_parser = positive_weight)]
+    semantic_object_weight: Option<f32>,
     /// Weight of a per-image RMSE of depth on transparent and specular pixels, added to the
     /// loss (the paper: 0, no such term). It is the object RMSE `didsee eval` reports, in
     /// normalised depth units; L1 alone settles on the median where the model cannot tell an
@@ -134,6 +139,11 @@ pub struct TrainVaeArgs {
     /// that drops them leaves the UNet nothing to find them with.
     #[arg(long, default_value_t = 1.0, value_parser = positive_weight)]
     rgb_object_weight: f32,
+    /// Reconstruction weight of the object pixels (class id >= 1) of the palette images
+    /// against their background (1: every pixel alike). Objects are a few percent of a
+    /// frame; without it the decoder learns to paint class maps black (background).
+    #[arg(long, default_value_t = 1.0, value_parser = positive_weight)]
+    palette_object_weight: f32,
     /// Probability that a crop is placed to hold a transparent or specular pixel (0: uniform).
     #[arg(long, default_value_t = 0.0, value_parser = probability)]
     object_crops: f32,
@@ -223,6 +233,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
         init: a.init,
         semantic_weight: a.semantic_weight,
         object_weight: a.object_weight,
+        semantic_object_weight: a.semantic_object_weight,
         object_rmse_weight: a.object_rmse_weight,
         object_crops: a.object_crops,
     };
@@ -239,6 +250,7 @@ pub fn train_vae(a: TrainVaeArgs) -> Result<()> {
         kl_weight: a.kl_weight,
         output_weight: a.output_weight,
         rgb_object_weight: a.rgb_object_weight,
+        palette_object_weight: a.palette_object_weight,
         object_crops: a.object_crops,
     };
     train_vae_loop(&cfg, &vae)?;
