@@ -3,7 +3,8 @@
 //! under the model's accuracy (the UNet's prediction goes through the same decoder), reported
 //! on the object mask and on all pixels with valid GT. The same for the class map: each frame's
 //! GT class map as a palette image, encoded, decoded and read back by nearest palette colour,
-//! with the per-class IoU that is the ceiling of the model's class map.
+//! with the per-class IoU that is the ceiling of the model's class map. The depth error is
+//! also split into the outer 8-pixel band of the image and the interior.
 //!
 //!     cargo run --release -p didsee-lab --example vae_round_trip -- DATA [N] [MODEL_DIR]
 //!
@@ -42,6 +43,13 @@ impl Errors {
     }
 }
 
+/// Images encoded and decoded as the pipeline does: padded as the model's `didsee.json` says
+/// (context border, size multiple), cropped back after.
+fn round_trip(model: &DidSee, images: &Tensor) -> Result<Tensor> {
+    let (padded, placement) = model.pad_frames(images)?;
+    Ok(placement.crop(&model.decode(&model.encode(&padded)?)?)?)
+}
+
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let Some(data) = args.first().map(PathBuf::from) else {
@@ -62,8 +70,14 @@ fn main() -> Result<()> {
     let [lo, hi] = model.config.default_range_m;
     let dataset = datasets::open("synthetic", &data, &datasets::OpenOptions::default())?;
     let (mut object, mut all) = (Errors::default(), Errors::default());
+    // The outer 8-pixel band of the image against the interior: whether the autoencoder
+    // alone accounts for the model's larger error along the borders.
+    let (mut band, mut interior) = (Errors::default(), Errors::default());
     let palette = model.config.palette.clone();
     let mut classes = ClassMetrics::new(palette.len());
+    // Mean decoded colour (in [-1, 1]) and pixel count per true class: tells a washed-out
+    // decoder (object colours pulled toward black) from one that confuses colours.
+    let mut colour_sums = vec![[0f64; 4]; palette.len()];
     for i in 0..limit.min(dataset.len()) {
         let s = dataset.load(i)?;
         let valid = |d: f32| d.is_finite() && (lo..=hi).contains(&d);
@@ -79,14 +93,29 @@ fn main() -> Result<()> {
             })
             .collect();
         let image = Tensor::from_vec(plane.repeat(3), (1, 3, s.height, s.width), &dev)?;
-        let decoded = model.decode(&model.encode(&image)?)?.mean_keepdim(1)?;
+        let decoded = round_trip(&model, &image)?.mean_keepdim(1)?;
         let out = decoded.flatten_all()?.to_vec1::<f32>()?;
-        for ((&gt, &v), &on_object) in s.gt_depth_m.iter().zip(&out).zip(&s.object_mask) {
+        let in_band = |i: usize| {
+            let (x, y) = (i % s.width, i / s.width);
+            x < 8 || y < 8 || x + 8 >= s.width || y + 8 >= s.height
+        };
+        for (i, ((&gt, &v), &on_object)) in s
+            .gt_depth_m
+            .iter()
+            .zip(&out)
+            .zip(&s.object_mask)
+            .enumerate()
+        {
             if !valid(gt) {
                 continue;
             }
             let e = f64::from((v.clamp(-1.0, 1.0) + 1.0) / 2.0 * (hi - lo) + lo - gt);
             all.add(e);
+            if in_band(i) {
+                band.add(e);
+            } else {
+                interior.add(e);
+            }
             if on_object {
                 object.add(e);
             }
@@ -101,8 +130,17 @@ fn main() -> Result<()> {
                 }
             }
             let image = Tensor::from_vec(chw, (1, 3, s.height, s.width), &dev)?;
-            let decoded = model.decode(&model.encode(&image)?)?.flatten_all()?;
-            let predicted = model.nearest_palette(&decoded.to_vec1::<f32>()?, pixels);
+            let decoded = round_trip(&model, &image)?.flatten_all()?;
+            let decoded = decoded.to_vec1::<f32>()?;
+            for (i, &c) in truth.iter().enumerate() {
+                if let Some(sum) = colour_sums.get_mut(c as usize) {
+                    for j in 0..3 {
+                        sum[j] += f64::from(decoded[j * pixels + i]);
+                    }
+                    sum[3] += 1.0;
+                }
+            }
+            let predicted = model.nearest_palette(&decoded, pixels);
             classes.add(&predicted, truth);
         }
     }
@@ -111,10 +149,21 @@ fn main() -> Result<()> {
     for (k, iou) in classes.iou().iter().enumerate() {
         let name = names.get(k).copied().unwrap_or("?");
         match iou {
-            Some(v) => println!("palette round trip IoU {name}: {v:.3}"),
+            Some(v) => {
+                let [r, g, b, n] = colour_sums[k];
+                let n = n.max(1.0);
+                println!(
+                    "palette round trip IoU {name}: {v:.3} (mean decoded colour {:.2} {:.2} {:.2} over {n} px)",
+                    r / n,
+                    g / n,
+                    b / n
+                )
+            }
             None => println!("palette round trip IoU {name}: no pixels"),
         }
     }
     println!("{}", all.line("all valid-GT pixels"));
+    println!("{}", band.line("outer 8-pixel band"));
+    println!("{}", interior.line("interior"));
     Ok(())
 }

@@ -496,6 +496,14 @@ pub struct DidSeeConfig {
     /// pixel per level) sets the VAE factor times 2^(UNet levels - 1).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pad_multiple_px: Option<usize>,
+    /// Pixels of replicated border added on every side before the VAE encodes a frame and
+    /// cropped after it decodes (a multiple of the VAE's downsampling factor; default 0, as
+    /// diffusers pipelines do). A small VAE's convolutions pad with zeros, and its decoder
+    /// reproduces depth worse along the image's edges than inside; with a context border
+    /// the edges of the frame are interior pixels of what the model sees. A model trained
+    /// with a context border must run with it (the trainer reads the same setting).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub context_pad_px: Option<usize>,
     /// Informational: the prompt convention of the stored embedding (2 or 77 tokens).
     #[serde(default)]
     pub empty_prompt_tokens: Option<usize>,
@@ -518,6 +526,7 @@ impl Default for DidSeeConfig {
             default_range_m: default_range(),
             palette: default_palette(),
             pad_multiple_px: None,
+            context_pad_px: None,
             empty_prompt_tokens: None,
             initialised_from: None,
         }

@@ -38,6 +38,24 @@ pub struct FrameOutput {
     pub semantic_rgb: Option<Vec<f32>>,
 }
 
+/// Where the frame lies inside the padded images of [`DidSee::pad_frames`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Placement {
+    pub top: usize,
+    pub left: usize,
+    pub height: usize,
+    pub width: usize,
+}
+
+impl Placement {
+    /// The frame's pixels of padded images `[B, C, H', W']`.
+    pub fn crop(&self, padded: &Tensor) -> Result<Tensor> {
+        Ok(padded
+            .narrow(2, self.top, self.height)?
+            .narrow(3, self.left, self.width)?)
+    }
+}
+
 /// Time per stage of one `predict` call.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct StageTimes {
@@ -107,6 +125,17 @@ impl DidSee {
                     path: didsee_path,
                     message: format!(
                         "pad_multiple_px: {m}, allowed a positive multiple of the VAE's downsampling factor {factor}"
+                    ),
+                });
+            }
+        }
+        if let Some(c) = config.context_pad_px {
+            let factor = vae_config.downsampling_factor();
+            if !c.is_multiple_of(factor) {
+                return Err(ModelError::File {
+                    path: didsee_path,
+                    message: format!(
+                        "context_pad_px: {c}, allowed a multiple of the VAE's downsampling factor {factor} (0 for none)"
                     ),
                 });
             }
@@ -225,6 +254,27 @@ impl DidSee {
         }
     }
 
+    /// Images `[B, C, H, W]` padded (edge pixels replicated) into what the model sees: the
+    /// context border of `didsee.json` on every side, then up to the size multiple.
+    pub fn pad_frames(&self, images: &Tensor) -> Result<(Tensor, Placement)> {
+        let (_, _, h, w) = images.dims4()?;
+        let c = self.config.context_pad_px.unwrap_or(0);
+        let m = self.size_multiple();
+        let (ph, pw) = ((h + 2 * c).div_ceil(m) * m, (w + 2 * c).div_ceil(m) * m);
+        let padded = images
+            .pad_with_same(2, c, ph - h - c)?
+            .pad_with_same(3, c, pw - w - c)?;
+        Ok((
+            padded,
+            Placement {
+                top: c,
+                left: c,
+                height: h,
+                width: w,
+            },
+        ))
+    }
+
     /// Completes a batch of frames of one size in one UNet call.
     pub fn predict(
         &self,
@@ -262,11 +312,7 @@ impl DidSee {
             ],
             0,
         )?;
-        let m = self.size_multiple();
-        let (ph, pw) = (h.div_ceil(m) * m, w.div_ceil(m) * m);
-        let images = images
-            .pad_with_same(2, 0, ph - h)?
-            .pad_with_same(3, 0, pw - w)?;
+        let (images, placement) = self.pad_frames(&images)?;
         times.preprocess = t0.elapsed();
 
         let t1 = Instant::now();
@@ -286,7 +332,7 @@ impl DidSee {
             n
         };
         let decoded = self.decode(&x0.narrow(0, 0, decode_n)?)?;
-        let decoded = decoded.narrow(2, 0, h)?.narrow(3, 0, w)?.contiguous()?;
+        let decoded = placement.crop(&decoded)?.contiguous()?;
         let depth_n = decoded
             .narrow(0, 0, n)?
             .mean(1)?

@@ -125,6 +125,7 @@ pub fn init_folder(
     let unet_levels = unet_config_levels(unet_text)?;
     let config = DidSeeConfig {
         pad_multiple_px: Some(vae_config.downsampling_factor() << (unet_levels - 1)),
+        context_pad_px: Some(2 * vae_config.downsampling_factor()),
         default_range_m: range_m,
         palette: PALETTE.to_vec(),
         empty_prompt_tokens: Some(2),

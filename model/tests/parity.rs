@@ -309,8 +309,8 @@ fn init_from_sd2_converts_a_stock_folder() {
     let _ = std::fs::remove_dir_all(&tmp);
 }
 
-/// A copy of the tiny model folder with `edit` applied, loaded: the error text.
-fn load_error(edit: impl Fn(&Path)) -> String {
+/// A copy of the tiny model folder with `edit` applied (the caller removes it).
+fn tiny_copy(edit: impl Fn(&Path)) -> PathBuf {
     let src = fixtures().join("tiny-didsee");
     let dir = std::env::temp_dir().join(format!(
         "didsee-bad-{}-{}",
@@ -327,6 +327,12 @@ fn load_error(edit: impl Fn(&Path)) -> String {
         }
     }
     edit(&dir);
+    dir
+}
+
+/// A copy of the tiny model folder with `edit` applied, loaded: the error text.
+fn load_error(edit: impl Fn(&Path)) -> String {
+    let dir = tiny_copy(edit);
     let err = DidSee::load(&dir, &Device::Cpu, &LoadOptions::default())
         .err()
         .map(|e| e.to_string())
@@ -389,6 +395,65 @@ fn bad_folders_are_clear_errors_naming_the_field_or_tensor() {
     let e =
         load_error(|d| std::fs::remove_file(d.join("empty_prompt_embedding.safetensors")).unwrap());
     assert!(e.contains("empty_prompt_embedding.safetensors"), "{e}");
+}
+
+/// `didsee.json` with `context_pad_px` set to `px`.
+fn with_context_pad(px: usize) -> impl Fn(&Path) {
+    move |d: &Path| {
+        let p = d.join("didsee.json");
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        v["context_pad_px"] = px.into();
+        std::fs::write(&p, v.to_string()).unwrap();
+    }
+}
+
+#[test]
+fn a_context_border_is_added_around_the_frame_and_cropped_back() {
+    let plain = DidSee::load(
+        &fixtures().join("tiny-didsee"),
+        &Device::Cpu,
+        &LoadOptions::default(),
+    )
+    .unwrap();
+    let dir = tiny_copy(with_context_pad(16));
+    let padded = DidSee::load(&dir, &Device::Cpu, &LoadOptions::default()).unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    let images = Tensor::randn(0f32, 0.5, (2, 3, 10, 12), &Device::Cpu).unwrap();
+    let (big, placement) = padded.pad_frames(&images).unwrap();
+    let (_, _, h, w) = big.dims4().unwrap();
+    assert!(h >= 10 + 32 && w >= 12 + 32, "{h}x{w}");
+    assert_eq!(h % padded.size_multiple(), 0);
+    assert_eq!(max_abs_diff(&placement.crop(&big).unwrap(), &images), 0.0);
+    // The border replicates the edge pixels.
+    let corner = big.narrow(2, 0, 1).unwrap().narrow(3, 0, 1).unwrap();
+    let first = images.narrow(2, 0, 1).unwrap().narrow(3, 0, 1).unwrap();
+    assert_eq!(max_abs_diff(&corner, &first), 0.0);
+    // Both models answer with the frame's size; the border changes what the model sees.
+    let rgb: Vec<u8> = (0..120 * 3).map(|i| (i * 7 % 256) as u8).collect();
+    let depth: Vec<f32> = (0..120).map(|i| 0.4 + i as f32 / 200.0).collect();
+    let f = FrameInput {
+        width: 12,
+        height: 10,
+        rgb: &rgb,
+        depth_m: &depth,
+        range_m: [0.3, 1.5],
+    };
+    let (a, _) = plain.predict(&[f], true).unwrap();
+    let (b, _) = padded.predict(&[f], true).unwrap();
+    assert_eq!(b[0].depth_m.len(), 120);
+    assert_eq!(b[0].class_map.as_ref().map(Vec::len), Some(120));
+    assert!(a[0]
+        .depth_m
+        .iter()
+        .zip(&b[0].depth_m)
+        .any(|(x, y)| (x - y).abs() > 1e-6));
+    // Not a multiple of the VAE factor: refused, naming the field and what is allowed.
+    let e = load_error(with_context_pad(3));
+    assert!(
+        e.contains("context_pad_px") && e.contains("multiple"),
+        "{e}"
+    );
 }
 
 #[test]

@@ -71,13 +71,14 @@ impl UNetTrainer {
     pub fn losses(&self, batch: &DepthBatch) -> Result<StepLosses> {
         let n = batch.rgb.dim(0)?;
         // The VAE encoder is frozen and its inputs are data: no graph to record.
-        let latents = self
+        // Crops are padded as inference pads frames, so a context border is trained with.
+        let (images, placement) = self
             .model
-            .encode(&Tensor::cat(&[&batch.rgb, &batch.depth_in], 0)?)?
-            .detach();
+            .pad_frames(&Tensor::cat(&[&batch.rgb, &batch.depth_in], 0)?)?;
+        let latents = self.model.encode(&images)?.detach();
         let (z_rgb, z_depth) = (latents.narrow(0, 0, n)?, latents.narrow(0, n, n)?);
         let x0 = self.model.denoise(&z_rgb, &z_depth)?;
-        let decoded = self.model.decode(&x0)?;
+        let decoded = placement.crop(&self.model.decode(&x0)?)?;
         let depth_pred = decoded.narrow(0, 0, n)?.mean_keepdim(1)?;
         let mut total = masked_l1(&depth_pred, &batch.depth_gt, &batch.depth_valid)?;
         let depth = total.to_scalar::<f32>()?;
