@@ -39,8 +39,12 @@ pub const VAE_CONFIG: &str = r#"{
 /// DidSee's scheduler (identical to the SD2-size one).
 pub const SCHEDULER_CONFIG: &str = crate::sd2::SCHEDULER_CONFIG;
 
-/// Class colours of the small model: background black, then well-separated primaries.
-pub const PALETTE: [[u8; 3]; 4] = [[0, 0, 0], [255, 0, 255], [0, 255, 0], [255, 255, 0]];
+/// Class colours of the small model: four evenly spaced grey levels (background black,
+/// diffuse, transparent, specular white). Its autoencoder has 4 channels at full resolution
+/// and carries brightness far better than hue: the embedded VAE's round trip of class maps
+/// painted in primaries (magenta, green, yellow) keeps almost nothing of the small object
+/// regions, in grey levels it keeps most (docs/measurements.md).
+pub const PALETTE: [[u8; 3]; 4] = [[0, 0, 0], [85, 85, 85], [170, 170, 170], [255, 255, 255]];
 
 fn parse<T: serde::de::DeserializeOwned>(s: &str) -> Result<T> {
     serde_json::from_str(s).map_err(|e| ModelError::Invalid(format!("built-in small config: {e}")))
