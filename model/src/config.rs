@@ -46,6 +46,43 @@ fn default_act() -> String {
     "silu".into()
 }
 
+/// A count diffusers takes as one value or one per block, where this implementation runs one
+/// value for every block: a list of equal values reads as that value; an uneven list is
+/// refused naming the field.
+fn uniform_per_block<'de, D: serde::Deserializer<'de>>(
+    field: &'static str,
+    d: D,
+) -> std::result::Result<usize, D::Error> {
+    match PerBlock::deserialize(d)? {
+        PerBlock::One(v) => Ok(v),
+        PerBlock::Each(v) => match v.split_first() {
+            Some((&first, rest)) if rest.iter().all(|&x| x == first) => Ok(first),
+            _ => Err(serde::de::Error::custom(format!(
+                "{field}: {v:?}; allowed one integer, or a list of equal integers (one per block)"
+            ))),
+        },
+    }
+}
+
+fn layers_per_block<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<usize, D::Error> {
+    uniform_per_block("layers_per_block", d)
+}
+
+fn cross_attention_dim<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<usize, D::Error> {
+    uniform_per_block("cross_attention_dim", d)
+}
+
+/// Tells a field given as `null` (`Some(None)`) from an absent one (`None`, via `default`).
+fn present_or_null<'de, D: serde::Deserializer<'de>, T: Deserialize<'de>>(
+    d: D,
+) -> std::result::Result<Option<Option<T>>, D::Error> {
+    Option::<T>::deserialize(d).map(Some)
+}
+
 /// `unet/config.json` of a diffusers `UNet2DConditionModel`.
 #[derive(Debug, Clone, Deserialize, serde::Serialize)]
 pub struct UNetConfig {
@@ -54,14 +91,20 @@ pub struct UNetConfig {
     pub block_out_channels: Vec<usize>,
     pub down_block_types: Vec<String>,
     pub up_block_types: Vec<String>,
-    #[serde(default = "default_layers")]
+    /// One value, or one per block (diffusers accepts both): this implementation runs the
+    /// same count in every block.
+    #[serde(default = "default_layers", deserialize_with = "layers_per_block")]
     pub layers_per_block: usize,
     /// In SD2 checkpoints this is the number of heads per block (diffusers' naming quirk).
     #[serde(default = "default_heads")]
     pub attention_head_dim: PerBlock,
     #[serde(default)]
     pub num_attention_heads: Option<PerBlock>,
-    #[serde(default = "default_cross_dim")]
+    /// One value, or one per block, which must all be equal.
+    #[serde(
+        default = "default_cross_dim",
+        deserialize_with = "cross_attention_dim"
+    )]
     pub cross_attention_dim: usize,
     #[serde(default = "default_groups")]
     pub norm_num_groups: usize,
@@ -81,8 +124,13 @@ pub struct UNetConfig {
     pub projection_class_embeddings_input_dim: Option<usize>,
     #[serde(default = "default_act")]
     pub act_fn: String,
-    #[serde(default)]
-    pub mid_block_type: Option<String>,
+    /// Absent: diffusers' default mid block; `null`: no mid block at all (as in diffusers).
+    #[serde(
+        default,
+        deserialize_with = "present_or_null",
+        skip_serializing_if = "Option::is_none"
+    )]
+    pub mid_block_type: Option<Option<String>>,
     #[serde(default)]
     pub addition_embed_type: Option<String>,
     #[serde(default)]
@@ -204,13 +252,13 @@ impl UNetConfig {
         if self.act_fn != "silu" {
             return Err(unsupported(F, "act_fn", &self.act_fn, "silu"));
         }
-        if let Some(m) = self.mid_block_type.as_deref() {
+        if let Some(Some(m)) = &self.mid_block_type {
             if m != "UNetMidBlock2DCrossAttn" {
                 return Err(unsupported(
                     F,
                     "mid_block_type",
                     m,
-                    "UNetMidBlock2DCrossAttn",
+                    "UNetMidBlock2DCrossAttn, null (no mid block)",
                 ));
             }
         }
@@ -238,8 +286,20 @@ impl UNetConfig {
             }
         }
         if let Some(v) = &self.only_cross_attention {
-            if v != &serde_json::Value::Bool(false) {
-                return Err(unsupported(F, "only_cross_attention", v, "false"));
+            let all_false = match v {
+                serde_json::Value::Bool(b) => !b,
+                serde_json::Value::Array(each) => {
+                    each.iter().all(|b| b == &serde_json::Value::Bool(false))
+                }
+                _ => false,
+            };
+            if !all_false {
+                return Err(unsupported(
+                    F,
+                    "only_cross_attention",
+                    v,
+                    "false, or a list of false (one per block)",
+                ));
             }
         }
         if self.dual_cross_attention == Some(true) {

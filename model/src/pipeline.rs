@@ -340,7 +340,14 @@ impl DidSee {
             .flatten_from(1)?
             .to_vec2::<f32>()?;
         let semantic = if decode_n > n {
-            Some(decoded.narrow(0, n, n)?.flatten_from(1)?.to_vec2::<f32>()?)
+            // Clamped as diffusers clamps a decoded image before reading it.
+            Some(
+                decoded
+                    .narrow(0, n, n)?
+                    .clamp(-1f32, 1f32)?
+                    .flatten_from(1)?
+                    .to_vec2::<f32>()?,
+            )
         } else {
             None
         };

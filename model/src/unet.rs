@@ -37,7 +37,8 @@ pub struct UNet {
     class_embedding: Option<TimestepEmbedding>,
     conv_in: Conv2d,
     down: Vec<DownBlock>,
-    mid: MidBlock,
+    /// None where the config says `mid_block_type: null`.
+    mid: Option<MidBlock>,
     up: Vec<UpBlock>,
     conv_norm_out: GroupNorm,
     conv_out: Conv2d,
@@ -117,24 +118,28 @@ impl UNet {
             .last()
             .ok_or_else(|| ModelError::Invalid("empty block_out_channels".into()))?;
         let vb_m = vb.pp("mid_block");
-        let mid = MidBlock {
-            resnet_in: ResnetBlock2D::new(
-                vb_m.pp("resnets.0"),
-                last,
-                last,
-                Some(temb),
-                groups,
-                eps,
-            )?,
-            attention: transformer(vb_m.pp("attentions.0"), last, *heads.last().unwrap_or(&1))?,
-            resnet_out: ResnetBlock2D::new(
-                vb_m.pp("resnets.1"),
-                last,
-                last,
-                Some(temb),
-                groups,
-                eps,
-            )?,
+        let mid = if matches!(c.mid_block_type, Some(None)) {
+            None
+        } else {
+            Some(MidBlock {
+                resnet_in: ResnetBlock2D::new(
+                    vb_m.pp("resnets.0"),
+                    last,
+                    last,
+                    Some(temb),
+                    groups,
+                    eps,
+                )?,
+                attention: transformer(vb_m.pp("attentions.0"), last, *heads.last().unwrap_or(&1))?,
+                resnet_out: ResnetBlock2D::new(
+                    vb_m.pp("resnets.1"),
+                    last,
+                    last,
+                    Some(temb),
+                    groups,
+                    eps,
+                )?,
+            })
         };
         let rev: Vec<usize> = ch.iter().rev().copied().collect();
         let rev_heads: Vec<usize> = heads.iter().rev().copied().collect();
@@ -235,9 +240,11 @@ impl UNet {
                 skips.push(x.clone());
             }
         }
-        x = self.mid.resnet_in.forward(&x, Some(&emb))?;
-        x = self.mid.attention.forward(&x, context, mode)?;
-        x = self.mid.resnet_out.forward(&x, Some(&emb))?;
+        if let Some(mid) = &self.mid {
+            x = mid.resnet_in.forward(&x, Some(&emb))?;
+            x = mid.attention.forward(&x, context, mode)?;
+            x = mid.resnet_out.forward(&x, Some(&emb))?;
+        }
         for block in &self.up {
             for (j, resnet) in block.resnets.iter().enumerate() {
                 let skip = skips

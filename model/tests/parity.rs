@@ -456,6 +456,83 @@ fn a_context_border_is_added_around_the_frame_and_cropped_back() {
     );
 }
 
+/// `unet/config.json` with `edit` applied to its JSON.
+fn unet_config_edit(edit: impl Fn(&mut serde_json::Value)) -> impl Fn(&Path) {
+    move |d: &Path| {
+        let p = d.join("unet/config.json");
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        edit(&mut v);
+        std::fs::write(&p, v.to_string()).unwrap();
+    }
+}
+
+/// The tiny model with `edit`, its depth on one frame (or the load error).
+fn tiny_depth(edit: impl Fn(&Path)) -> Result<Vec<f32>, String> {
+    let dir = tiny_copy(edit);
+    let model = DidSee::load(&dir, &Device::Cpu, &LoadOptions::default());
+    let _ = std::fs::remove_dir_all(&dir);
+    let model = model.map_err(|e| e.to_string())?;
+    let rgb: Vec<u8> = (0..64 * 3).map(|i| (i * 5 % 256) as u8).collect();
+    let depth: Vec<f32> = (0..64).map(|i| 0.4 + i as f32 / 100.0).collect();
+    let f = FrameInput {
+        width: 8,
+        height: 8,
+        rgb: &rgb,
+        depth_m: &depth,
+        range_m: [0.3, 1.5],
+    };
+    let (out, _) = model.predict(&[f], false).map_err(|e| e.to_string())?;
+    Ok(out[0].depth_m.clone())
+}
+
+#[test]
+fn per_block_list_spellings_diffusers_accepts_load_as_the_same_model() {
+    let plain = tiny_depth(|_| {}).unwrap();
+    for (field, list) in [
+        ("layers_per_block", serde_json::json!([2, 2, 2])),
+        ("cross_attention_dim", serde_json::json!([16, 16, 16])),
+        (
+            "only_cross_attention",
+            serde_json::json!([false, false, false]),
+        ),
+    ] {
+        let listed = tiny_depth(unet_config_edit(|v| v[field] = list.clone()));
+        assert_eq!(listed.as_ref(), Ok(&plain), "{field}: {list}");
+    }
+    // Uneven lists are refused naming the field.
+    for (field, list) in [
+        ("layers_per_block", serde_json::json!([2, 1, 2])),
+        ("cross_attention_dim", serde_json::json!([16, 24, 16])),
+        (
+            "only_cross_attention",
+            serde_json::json!([false, true, false]),
+        ),
+    ] {
+        let e = tiny_depth(unet_config_edit(|v| v[field] = list.clone())).unwrap_err();
+        assert!(e.contains(field), "{field}: {e}");
+    }
+}
+
+#[test]
+fn mid_block_type_null_means_no_mid_block() {
+    let no_mid = unet_config_edit(|v| v["mid_block_type"] = serde_json::Value::Null);
+    // Without the mid block's weights the model loads and runs, and differs from the stock
+    // one; weights of a mid block the config does not have are left unused (diffusers warns).
+    let ignored = tiny_depth(&no_mid).unwrap();
+    let without = tiny_depth(|d: &Path| {
+        no_mid(d);
+        let p = d.join("unet/diffusion_pytorch_model.safetensors");
+        let mut t = read_tensors(&p, &Device::Cpu).unwrap();
+        t.retain(|name, _| !name.starts_with("mid_block."));
+        candle_core::safetensors::save(&t, &p).unwrap();
+    })
+    .unwrap();
+    assert!(without.iter().all(|d| d.is_finite()));
+    assert_eq!(without, ignored);
+    assert_ne!(without, tiny_depth(|_| {}).unwrap());
+}
+
 #[test]
 fn multi_step_ddim_runs_and_differs_from_single_step() {
     let dir = fixtures().join("tiny-didsee");
