@@ -94,6 +94,13 @@ pub fn validate_request(
             ),
         );
     }
+    if h.reserved != 0 {
+        // Rejected now so that a later protocol may give the field a meaning.
+        return fail(
+            Status::InvalidFlags,
+            format!("reserved: {:#x}, must be 0", h.reserved),
+        );
+    }
     if kind == RequestKind::Status {
         // A status request carries no frame; only its payload length is checked.
         if payload_len != 0 {
@@ -270,6 +277,18 @@ mod tests {
         assert_eq!(v.layout.width, 640);
         assert!(v.want_points && !v.want_semantic);
         assert_eq!(v.range, None);
+    }
+
+    #[test]
+    fn rejects_a_nonzero_reserved_field() {
+        let (mut h, len) = good(64, 48);
+        h.reserved = 1;
+        let (s, m) = status_of(&h, len);
+        assert_eq!(s, Status::InvalidFlags);
+        assert!(
+            m.starts_with("reserved: 0x1") && m.contains("must be 0"),
+            "{m}"
+        );
     }
 
     #[test]
