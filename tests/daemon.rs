@@ -309,3 +309,39 @@ fn daemon_runs_tuned_unless_the_user_chose() {
     // Nothing to set: no re-execution.
     assert!(!env.contains("DIDSEE_TUNED"), "{env}");
 }
+
+/// Negative numbers in `didsee complete`'s flags reach the protocol's validation (whose message
+/// names the field and the allowed values) instead of failing as unknown arguments.
+#[test]
+fn complete_passes_negative_numbers_to_the_validation() {
+    let service = unique_service("negative");
+    let _daemon = start_daemon(&service, &[]);
+    let dir = std::env::temp_dir().join(format!("didsee-negative-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (w, h) = (32, 24);
+    didsee_lab::io::write::rgb8(&dir.join("rgb.png"), w, h, vec![120; w * h * 3]).unwrap();
+    didsee_lab::io::write::gray16(&dir.join("depth.png"), w, h, vec![800; w * h]).unwrap();
+    let complete = |flag: &str, value: &str| {
+        let out = Command::new(didsee_bin())
+            .args(["complete", "--rgb"])
+            .arg(dir.join("rgb.png"))
+            .arg("--depth")
+            .arg(dir.join("depth.png"))
+            .args([flag, value, "--service", &service, "--out"])
+            .arg(dir.join("out"))
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{flag} {value} was accepted");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let e = complete("--intrinsics", "-500,500,16,12");
+    assert!(e.contains("fx: -500") && e.contains("positive"), "{e}");
+    let e = complete("--depth-scale", "-0.001");
+    assert!(e.contains("depth_scale_m_per_unit: -0.001"), "{e}");
+    let e = complete("--range", "-1,2");
+    assert!(
+        e.contains("--range") && !e.contains("unexpected argument"),
+        "{e}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

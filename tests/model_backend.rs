@@ -184,7 +184,11 @@ fn real_openni_frame_keeps_the_sensor_depth_and_fills_every_hole() {
         .arg(fixture.join("rgb.png"))
         .arg("--depth")
         .arg(fixture.join("depth_mm.png"))
-        .args(["--intrinsics", "572.883,542.740,314.649,240.160"])
+        .args([
+            "--intrinsics",
+            "572.883,542.740,314.649,240.160",
+            "--semantic",
+        ])
         .args(["--service", &service, "--out"])
         .arg(&out)
         .status()
@@ -215,6 +219,10 @@ fn real_openni_frame_keeps_the_sensor_depth_and_fills_every_hole() {
         done.iter().any(|&d| d > 2.0),
         "depth was clipped into the training range"
     );
+    // --semantic writes the class map: one class id per pixel.
+    let (cw, ch, classes) = didsee_lab::io::read::labels(&out.join("class.png")).unwrap();
+    assert_eq!((cw, ch), (640, 480));
+    assert!(classes.iter().all(|&c| c < 4));
     let summary = std::fs::read_to_string(out.join("summary.json")).unwrap();
     assert!(
         summary.contains("\"points\": 307200"),

@@ -20,15 +20,16 @@ pub struct CompleteArgs {
     #[arg(long)]
     depth: PathBuf,
     /// Metres per unit of a 16-bit depth PNG (0.001 = millimetres, D435; 0.00025 = L515).
-    #[arg(long, default_value_t = 0.001)]
+    // Negative numbers reach the protocol's validation, which names the allowed values.
+    #[arg(long, default_value_t = 0.001, allow_negative_numbers = true)]
     depth_scale: f32,
     /// Camera intrinsics in pixels, "fx,fy,cx,cy"; enables points.ply.
-    #[arg(long, value_name = "FX,FY,CX,CY")]
+    #[arg(long, value_name = "FX,FY,CX,CY", allow_hyphen_values = true)]
     intrinsics: Option<String>,
     /// Depth range: "MIN,MAX" in metres, or a preset: transcg, clearpose, dreds, std, auto.
-    #[arg(long, value_name = "MIN,MAX|PRESET")]
+    #[arg(long, value_name = "MIN,MAX|PRESET", allow_hyphen_values = true)]
     range: Option<String>,
-    /// Also ask for the semantic class map (backends that predict one).
+    /// Also ask for the semantic class map (backends that predict one); writes class.png.
     #[arg(long)]
     semantic: bool,
     /// fused (default): the sensor's depth where it is valid on an opaque surface, the model's
@@ -109,7 +110,8 @@ pub fn run(a: CompleteArgs) -> Result<()> {
     Ok(())
 }
 
-/// Writes depth.png (mm), depth.npy (m), depth_color.png, points.ply, summary.json.
+/// Writes depth.png (mm), depth.npy (m), depth_color.png, source.png, class.png, points.ply,
+/// summary.json.
 pub fn write_outputs(out: &Path, done: &Completed, rgb: &[u8]) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let (w, h) = (done.width as usize, done.height as usize);
@@ -129,6 +131,9 @@ pub fn write_outputs(out: &Path, done: &Completed, rgb: &[u8]) -> Result<()> {
     if let Some(src) = &done.source_map {
         write::gray8(&out.join("source.png"), w, h, src.clone())?;
     }
+    if let Some(classes) = &done.class_map {
+        write::gray8(&out.join("class.png"), w, h, classes.clone())?;
+    }
     let mut points = None;
     if let Some(p) = &done.points_m {
         points = Some(write::ply(&out.join("points.ply"), p, rgb)?);
@@ -141,6 +146,7 @@ pub fn write_outputs(out: &Path, done: &Completed, rgb: &[u8]) -> Result<()> {
             "depth.png": "uint16, 1 unit = 1 mm, 0 = no depth",
             "depth.npy": "float32 metres, shape (height, width), NaN = no depth",
             "source.png": if done.source_map.is_some() { "uint8 per pixel: 0 sensor depth kept, 1 model depth (aligned to the sensor), 2 classical fill" } else { "not written: the backend reports no source" },
+            "class.png": if done.class_map.is_some() { "uint8 class id per pixel: 0 background, 1 diffuse, 2 transparent, 3 specular" } else { "not written: no --semantic, or the backend predicts no class map" },
             "depth_color.png": format!("turbo colour map over [{lo:.3}, {hi:.3}] m, black = no depth"),
             "points.ply": if points.is_some() { "binary PLY, float x y z metres (x right, y down, z forward), uchar rgb" } else { "not written: no --intrinsics" },
         },
