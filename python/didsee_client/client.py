@@ -42,6 +42,16 @@ def _intrinsics(K) -> tuple[float, float, float, float]:
     )
 
 
+def _interruptible_wait(listener, seconds: float) -> None:
+    """Waits for a notification; a signal that interrupts the wait (SIGSTOP/SIGCONT, a
+    handled SIGCHLD) only ends this wait early: the caller's loop checks again."""
+    try:
+        listener.timed_wait(iox2.Duration.from_secs_f64(seconds))
+    except iox2.ListenerWaitError as e:
+        if "Interrupt" not in repr(e):
+            raise
+
+
 @dataclass
 class Completed:
     """The daemon's answer. Arrays are views on shared memory unless `copy=True` was passed."""
@@ -223,7 +233,7 @@ class Client:
                 raise DaemonTimeout(
                     f"the daemon on '{self.service}' did not answer within {self.timeout} s"
                 )
-            listener.timed_wait(iox2.Duration.from_secs_f64(min(left, 0.2)))
+            _interruptible_wait(listener, min(left, 0.2))
 
     @staticmethod
     def _receive(pending, request_id: int):

@@ -153,3 +153,24 @@ def test_protocol_layout_matches_the_document():
     assert p.request_layout(5, 3, p.DEPTH_F32_METRES) == (64, 60, 124)
     assert p.response_layout(5, 3, True, True) == (64, 128, 308)
     assert p.response_layout(5, 3, True, True, source=True) == (64, 128, 320, 335)
+
+
+def test_an_interrupted_wait_is_retried_other_wait_errors_are_not():
+    import iceoryx2 as iox2
+    from didsee_client.client import _interruptible_wait
+
+    class Listener:
+        def __init__(self, error):
+            self.error, self.calls = error, 0
+
+        def timed_wait(self, _duration):
+            self.calls += 1
+            raise self.error
+
+    # SIGSTOP/SIGCONT interrupts the wait: it ends early, the caller's loop checks again.
+    stopped = Listener(iox2.ListenerWaitError("InterruptSignal"))
+    _interruptible_wait(stopped, 0.01)
+    assert stopped.calls == 1
+    broken = Listener(iox2.ListenerWaitError("InternalFailure"))
+    with pytest.raises(iox2.ListenerWaitError):
+        _interruptible_wait(broken, 0.01)
