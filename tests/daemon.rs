@@ -345,3 +345,48 @@ fn complete_passes_negative_numbers_to_the_validation() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// One largest-frame request does not grow the daemon's shared memory: a client under a 4 GiB
+/// address-space limit (as in many robot containers) is served after it, and a larger frame
+/// is refused naming `--max-frame`.
+#[test]
+fn shared_memory_stays_bounded_by_the_largest_frame() {
+    let service = unique_service("max-frame");
+    let _daemon = start_daemon(&service, &[]);
+    let roundtrip = |w: u32, h: u32| {
+        loadgen(&[
+            "roundtrip",
+            "--service",
+            &service,
+            "--requests",
+            "1",
+            "--width",
+            &w.to_string(),
+            "--height",
+            &h.to_string(),
+        ])
+        .output()
+        .unwrap()
+    };
+    let big = roundtrip(4096, 4096);
+    assert!(!big.status.success());
+    let e = String::from_utf8_lossy(&big.stderr);
+    assert!(
+        e.contains("4096x4096") && e.contains("1920x1080") && e.contains("--max-frame"),
+        "{e}"
+    );
+    assert!(roundtrip(1920, 1080).status.success());
+    let limited = Command::new("bash")
+        .arg("-c")
+        .arg(format!(
+            "ulimit -v 4194304 && exec {} roundtrip --service {service} --requests 3",
+            loadgen_bin().display()
+        ))
+        .output()
+        .unwrap();
+    assert!(
+        limited.status.success(),
+        "{}",
+        String::from_utf8_lossy(&limited.stderr)
+    );
+}

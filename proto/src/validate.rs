@@ -13,6 +13,24 @@ use crate::range::{DepthRange, DepthRangePreset};
 pub struct Limits {
     pub max_width: u32,
     pub max_height: u32,
+    /// The largest frame, as width x height: a frame may have any shape within
+    /// `max_width` x `max_height` but at most this many pixels (a 1920x1080 limit also
+    /// takes 1080x1920). The daemon sizes its shared memory for it once and never grows it.
+    pub max_frame: (u32, u32),
+}
+
+impl Limits {
+    /// The protocol's bounds, 4096 per side, with `max_frame` as the largest frame.
+    pub fn with_max_frame(width: u32, height: u32) -> Self {
+        Self {
+            max_frame: (width, height),
+            ..Self::default()
+        }
+    }
+
+    pub fn max_pixels(&self) -> u64 {
+        u64::from(self.max_frame.0) * u64::from(self.max_frame.1)
+    }
 }
 
 impl Default for Limits {
@@ -20,6 +38,7 @@ impl Default for Limits {
         Self {
             max_width: 4096,
             max_height: 4096,
+            max_frame: (4096, 4096),
         }
     }
 }
@@ -134,6 +153,20 @@ pub fn validate_request(
         return fail(
             Status::InvalidDimensions,
             format!("height: {} is not in 1..={}", h.height, limits.max_height),
+        );
+    }
+    let pixels = u64::from(h.width) * u64::from(h.height);
+    if pixels > limits.max_pixels() {
+        let (mw, mh) = limits.max_frame;
+        return fail(
+            Status::InvalidDimensions,
+            format!(
+                "width x height: {}x{} = {pixels} pixels, more than this daemon's largest frame \
+                 {mw}x{mh} = {} pixels (didsee serve --max-frame)",
+                h.width,
+                h.height,
+                limits.max_pixels()
+            ),
         );
     }
     let Some(color_encoding) = ColorEncoding::from_wire(h.color_encoding) else {
@@ -277,6 +310,24 @@ mod tests {
         assert_eq!(v.layout.width, 640);
         assert!(v.want_points && !v.want_semantic);
         assert_eq!(v.range, None);
+    }
+
+    #[test]
+    fn a_frame_above_the_largest_is_refused_naming_the_limit_in_any_shape() {
+        let limits = Limits::with_max_frame(64, 48);
+        let (h, len) = good(48, 64);
+        assert!(
+            validate_request(&h, len, &limits).is_ok(),
+            "portrait of the same size"
+        );
+        let (h, len) = good(64, 49);
+        let e = validate_request(&h, len, &limits).unwrap_err();
+        assert_eq!(e.status, Status::InvalidDimensions);
+        assert!(
+            e.message.contains("64x49 = 3136 pixels") && e.message.contains("--max-frame"),
+            "{}",
+            e.message
+        );
     }
 
     #[test]

@@ -78,6 +78,11 @@ pub struct ServeArgs {
     /// Also complete camera frames published on this topic and publish them on TOPIC/completed.
     #[arg(long, value_name = "TOPIC")]
     stream: Option<String>,
+    /// The largest frame served, WIDTHxHEIGHT (any shape with at most this many pixels, each
+    /// side at most 4096). Shared memory is sized for it at start and never grows, so every
+    /// client maps the same, bounded segment; larger requests are refused naming this flag.
+    #[arg(long, default_value = "1920x1080", value_name = "WxH")]
+    max_frame: String,
     /// Most same-size requests run in one backend call.
     #[arg(long, default_value_t = 4)]
     max_batch: usize,
@@ -97,8 +102,10 @@ pub fn run(a: ServeArgs) -> Result<()> {
     if a.max_batch == 0 || a.max_batch > 64 {
         return Err(anyhow!("--max-batch {}: must be in 1..=64", a.max_batch));
     }
+    let (max_w, max_h) = parse_max_frame(&a.max_frame)?;
     let backend = build(&a.backend.spec())?;
     let config = DaemonConfig {
+        limits: didsee_proto::Limits::with_max_frame(max_w, max_h),
         service: a.service,
         max_clients: a.max_clients,
         stream_topic: a.stream,
@@ -111,4 +118,17 @@ pub fn run(a: ServeArgs) -> Result<()> {
         println!("didsee: ready");
     })?;
     Ok(())
+}
+
+/// `--max-frame WxH`: both sides in 1..=4096.
+fn parse_max_frame(s: &str) -> Result<(u32, u32)> {
+    let parsed = s
+        .split_once('x')
+        .and_then(|(w, h)| Some((w.trim().parse::<u32>().ok()?, h.trim().parse::<u32>().ok()?)));
+    match parsed {
+        Some((w, h)) if (1..=4096).contains(&w) && (1..=4096).contains(&h) => Ok((w, h)),
+        _ => Err(anyhow!(
+            "--max-frame {s}: expected WIDTHxHEIGHT with both in 1..=4096, e.g. 1920x1080"
+        )),
+    }
 }

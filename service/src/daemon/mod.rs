@@ -74,7 +74,7 @@ impl Default for DaemonConfig {
             service: didsee_proto::DEFAULT_SERVICE.into(),
             max_clients: 8,
             stream_topic: None,
-            limits: Limits::default(),
+            limits: Limits::with_max_frame(1920, 1080),
             housekeeping: Duration::from_millis(250),
             shm_dir: PathBuf::from("/dev/shm"),
             max_batch: 4,
@@ -126,7 +126,8 @@ pub fn serve(
     mut backend: Box<dyn Backend>,
     on_ready: impl FnOnce(),
 ) -> Result<(), DaemonError> {
-    let needed = shm::bytes_needed(config.max_clients, 640, 480);
+    let (max_w, max_h) = config.limits.max_frame;
+    let needed = shm::bytes_needed(config.max_clients, max_w as usize, max_h as usize);
     let free = shm::check(&config.shm_dir, needed).map_err(DaemonError::SharedMemory)?;
     info!(
         free_mib = free >> 20,

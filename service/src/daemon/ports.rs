@@ -27,6 +27,12 @@ pub(super) struct Stream {
 
 type StreamFactories = (FramesService, EventService, CompletedService, EventService);
 
+/// Response slots the server preallocates: two active requests per client, each answered
+/// once, plus slack for the response being written.
+pub(super) fn responses_in_flight(max_clients: usize) -> usize {
+    2 * max_clients + 2
+}
+
 pub(super) struct Ports {
     pub node: Node<Ipc>,
     pub service: RequestResponse,
@@ -56,6 +62,12 @@ impl Ports {
 
         let names = ServiceNames::new(&config.service);
         let max_clients = config.max_clients.max(1);
+        // Sized once for the largest frame and never grown: a segment that grew with one
+        // big request would be mapped by every client connecting later.
+        let (max_w, max_h) = config.limits.max_frame;
+        let largest_response = ResponseLayout::largest(max_w as usize, max_h as usize).total_len;
+        let largest_stream_start =
+            largest_response.min(ResponseLayout::largest(640, 480).total_len);
         let service = node
             .service_builder(&service_name(&names.request_response)?)
             .request_response::<[u8], [u8]>()
@@ -66,7 +78,7 @@ impl Ports {
             .max_nodes(max_clients + 4)
             .max_active_requests_per_client(2)
             .max_loaned_requests(2)
-            .max_response_buffer_size(2)
+            .max_response_buffer_size(1)
             .max_borrowed_responses_per_pending_response(1)
             .open_or_create()
             .map_err(|e| match format!("{e:?}") {
@@ -83,9 +95,14 @@ impl Ports {
             })?;
         let server: Server<Ipc, [u8], RequestHeader, [u8], ResponseHeader> = service
             .server_builder()
-            .initial_max_slice_len(ResponseLayout::largest(640, 480).total_len)
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .initial_max_slice_len(largest_response)
+            .allocation_strategy(AllocationStrategy::Static)
             .max_loaned_responses_per_request(1)
+            // iceoryx2's worst case is 2 x active x (buffer + borrowed + loaned) responses per
+            // client (96 for 8 clients); this daemon sends one response per request, one at a
+            // time, and a client holds at most one per active request. Each slot is the
+            // largest frame's response, and every client maps them all.
+            .override_response_preallocation(move |_| responses_in_flight(max_clients))
             .create()
             .map_err(|e| match format!("{e:?}") {
                 d if d.contains("ExceedsMaxSupportedServers") => DaemonError::AlreadyRunning {
@@ -133,7 +150,10 @@ impl Ports {
                     .ice("frame subscriber")?,
                 completed: completed
                     .publisher_builder()
-                    .initial_max_slice_len(ResponseLayout::largest(640, 480).total_len)
+                    // Grows with the frames, at most to the largest one (larger are refused):
+                    // every subscriber holds up to 4 samples, too many to preallocate at the
+                    // largest size.
+                    .initial_max_slice_len(largest_stream_start)
                     .allocation_strategy(AllocationStrategy::PowerOfTwo)
                     .max_loaned_samples(1)
                     .create()

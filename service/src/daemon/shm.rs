@@ -27,7 +27,8 @@ pub fn check(dir: &Path, needed: u64) -> Result<u64, String> {
     if free < needed {
         return Err(format!(
             "{} has {} MiB free but the daemon needs about {} MiB for its shared-memory segments \
-             (fewer --max-clients needs less); enlarge it, e.g. `mount -o remount,size=2G {}` \
+             (a smaller --max-frame or fewer --max-clients needs less); enlarge it, e.g. \
+             `mount -o remount,size=2G {}` \
              or docker's --shm-size=2g",
             dir.display(),
             free >> 20,
@@ -48,7 +49,10 @@ mod tests {
         let free = free_bytes(&dir).unwrap();
         assert!(check(&dir, 1).is_ok());
         let e = check(&dir, free + (1 << 40)).unwrap_err();
-        assert!(e.contains("MiB free") && e.contains("--max-clients"), "{e}");
+        assert!(
+            e.contains("MiB free") && e.contains("--max-clients") && e.contains("--max-frame"),
+            "{e}"
+        );
     }
 
     #[test]
