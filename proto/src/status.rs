@@ -14,6 +14,9 @@ pub struct DaemonStatus {
     pub connected_clients: usize,
     pub requests_served: u64,
     pub requests_rejected: u64,
+    /// The rejected requests per status name (`InvalidDimensions`, ...).
+    #[serde(default)]
+    pub requests_rejected_by_status: std::collections::BTreeMap<String, u64>,
     /// Requests dropped because their client had gone before they ran.
     pub requests_dropped: u64,
     /// Streaming mode: topic, frames completed, frames dropped (newest frame won).

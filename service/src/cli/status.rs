@@ -18,6 +18,14 @@ pub fn run(service: &str) -> Result<()> {
         "requests:         {} served, {} rejected, {} dropped (client gone)",
         s.requests_served, s.requests_rejected, s.requests_dropped
     );
+    if !s.requests_rejected_by_status.is_empty() {
+        let counts: Vec<String> = s
+            .requests_rejected_by_status
+            .iter()
+            .map(|(status, n)| format!("{status} {n}"))
+            .collect();
+        println!("rejected:         {}", counts.join(", "));
+    }
     if let Some(t) = &s.stream_topic {
         println!(
             "stream '{t}':     {} frames completed, {} dropped (newest frame won)",

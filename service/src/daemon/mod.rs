@@ -6,15 +6,17 @@
 //! between, so a new client waits for at most one request of every other client.
 
 mod queue;
+mod rejections;
 pub mod respond;
 pub mod shm;
+mod stop;
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use didsee_proto::transport::{Ipc, RequestResponse};
 use didsee_proto::DaemonStatus;
-use didsee_proto::{Limits, RequestHeader, ResponseHeader, PROTOCOL_VERSION};
+use didsee_proto::{Limits, RequestHeader, ResponseHeader, Status, PROTOCOL_VERSION};
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::identifiers::UniqueClientId;
 use iceoryx2::port::notifier::Notifier;
@@ -26,6 +28,7 @@ use tracing::{debug, info, info_span, warn};
 use didsee_backends::Backend;
 use ports::{Ports, Stream};
 use queue::FairQueue;
+use rejections::RejectionLog;
 use respond::{handle, prepare, run_batch, Outcome, Prepared, Scratch};
 
 /// Loans `outcome.payload_len()` bytes from `$port` (an active request or the stream's
@@ -118,7 +121,11 @@ struct Counters {
     served: u64,
     rejected: u64,
     dropped: u64,
+    rejections: RejectionLog,
 }
+
+/// How often a flood of rejected requests gets a summary line.
+const REJECTION_LOG_INTERVAL: Duration = Duration::from_secs(10);
 
 /// Runs until SIGINT/SIGTERM. `on_ready` is called once the service is up.
 pub fn serve(
@@ -176,6 +183,7 @@ pub fn serve(
         served: 0,
         rejected: 0,
         dropped: 0,
+        rejections: RejectionLog::new(REJECTION_LOG_INTERVAL, Instant::now()),
     };
     let mut scratch = Scratch::default();
     let mut last_housekeeping = Instant::now();
@@ -248,7 +256,13 @@ pub fn serve(
             );
         }
         if let Some(s) = stream.as_mut() {
-            busy |= stream_once(s, &config.limits, backend.as_mut(), &mut scratch);
+            busy |= stream_once(
+                s,
+                &config.limits,
+                backend.as_mut(),
+                &mut scratch,
+                &mut counters.rejections,
+            );
         }
         if busy {
             last_work = Instant::now();
@@ -266,6 +280,7 @@ fn housekeeping(
     counters: &mut Counters,
 ) {
     node.try_cleanup_dead_nodes();
+    counters.rejections.flush_if_due(Instant::now());
     let mut gone = Vec::new();
     queue.retain_or_take(|q| client_alive(service, &q.request), &mut gone);
     if !gone.is_empty() {
@@ -368,6 +383,16 @@ fn serve_batch(
             counters.served += 1;
         } else {
             counters.rejected += 1;
+            let status = outcome
+                .header
+                .status()
+                .map_or_else(|| outcome.header.status.to_string(), |s| format!("{s:?}"));
+            counters.rejections.record(
+                &status,
+                h.request_id,
+                &outcome.header.error_message(),
+                Instant::now(),
+            );
         }
         if let Err(e) = respond_to(&q.request, outcome, scratch) {
             warn!("could not answer request {}: {e}", h.request_id);
@@ -462,6 +487,7 @@ fn stream_once(
     limits: &Limits,
     backend: &mut dyn Backend,
     scratch: &mut Scratch,
+    rejections: &mut RejectionLog,
 ) -> bool {
     let mut newest = None;
     loop {
@@ -497,6 +523,15 @@ fn stream_once(
         Vec::new,
     );
     drop(sample);
+    if let Some(status) = outcome.header.status().filter(|&s| s != Status::Ok) {
+        let message = outcome.header.error_message();
+        rejections.record(
+            &format!("{status:?}"),
+            h.request_id,
+            &message,
+            Instant::now(),
+        );
+    }
     let published = publish!(s.completed, outcome, scratch);
     match published {
         Ok(_) => {
@@ -526,6 +561,7 @@ fn status_json(
         connected_clients,
         requests_served: c.served,
         requests_rejected: c.rejected,
+        requests_rejected_by_status: c.rejections.totals.clone(),
         requests_dropped: c.dropped,
         stream_topic: stream.map(|s| s.topic.clone()),
         stream_frames_completed: stream.map_or(0, |s| s.frames_completed),

@@ -8,7 +8,7 @@ use didsee_proto::{
     validate_request, Limits, ProtocolError, RequestHeader, RequestKind, RequestView,
     ResponseHeader, ResponseLayout, ResponseSections, Status, ValidRequest,
 };
-use tracing::{debug, warn};
+use tracing::debug;
 
 use didsee_backends::fill::depth_to_metres;
 use didsee_backends::{Backend, BackendInput, BackendOutput};
@@ -175,7 +175,7 @@ pub fn prepare<'a>(
     let valid = match validate_request(h, payload.len(), limits) {
         Ok(v) => v,
         Err(e) => {
-            warn!(request_id = h.request_id, status = ?e.status, "rejected: {}", e.message);
+            // Logged by the caller's RejectionLog, which keeps floods to a line per interval.
             return Prepared::Done(error_outcome(h, &e));
         }
     };
