@@ -4,6 +4,8 @@
 //! backend, and turns the backend's metres into the response afterwards: backends see plain
 //! buffers and know nothing about iceoryx2.
 
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
 use std::time::Duration;
 
 use didsee_proto::{ColorEncoding, DepthRange};
@@ -67,6 +69,10 @@ pub enum BackendError {
 pub trait Backend {
     /// Name shown by `didsee status`.
     fn name(&self) -> &str;
+
+    /// A flag another thread raises to stop work in progress: a backend whose calls can run
+    /// long checks it and fails the call early. Backends that answer quickly ignore it.
+    fn set_interrupt(&mut self, _flag: Arc<AtomicBool>) {}
 
     /// Completes several frames of one size; models batch them into one call. `outs` has one
     /// cleared output per input.

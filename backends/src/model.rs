@@ -170,6 +170,11 @@ impl Backend for ModelBackend {
         &self.name
     }
 
+    fn set_interrupt(&mut self, flag: std::sync::Arc<std::sync::atomic::AtomicBool>) {
+        self.model
+            .set_interrupt(didsee_model::Interrupt::from(flag));
+    }
+
     fn complete(
         &mut self,
         input: &BackendInput<'_>,

@@ -16,6 +16,8 @@ pub enum ModelError {
     Invalid(String),
     #[error("candle: {0}")]
     Candle(#[from] candle_core::Error),
+    #[error("interrupted: the prediction was stopped before it finished")]
+    Interrupted,
 }
 
 pub type Result<T> = std::result::Result<T, ModelError>;

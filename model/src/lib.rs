@@ -13,6 +13,7 @@ pub mod convert;
 pub mod embeddings;
 pub mod error;
 pub mod folder;
+pub mod interrupt;
 pub mod kernels;
 pub mod layers;
 pub mod pipeline;
@@ -24,4 +25,5 @@ pub mod unet;
 pub mod vae;
 
 pub use error::{ModelError, Result};
+pub use interrupt::Interrupt;
 pub use pipeline::{DidSee, FrameInput, FrameOutput, LoadOptions, StageTimes};

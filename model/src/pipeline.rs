@@ -245,6 +245,13 @@ impl DidSee {
         &self.device
     }
 
+    /// Makes `interrupt` stop a running [`DidSee::predict`] (with [`ModelError::Interrupted`])
+    /// between its stages, images and UNet blocks once another thread raises it.
+    pub fn set_interrupt(&mut self, interrupt: crate::Interrupt) {
+        self.vae.interrupt = interrupt.clone();
+        self.unet.interrupt = interrupt;
+    }
+
     /// Inputs are padded to multiples of this many pixels (and cropped back).
     pub fn size_multiple(&self) -> usize {
         let factor = self.vae.config.downsampling_factor();

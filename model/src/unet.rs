@@ -43,6 +43,8 @@ pub struct UNet {
     conv_norm_out: GroupNorm,
     conv_out: Conv2d,
     self_attention: SelfAttentionMode,
+    /// Checked before every resnet block: a raised flag ends `forward` early.
+    pub interrupt: crate::Interrupt,
 }
 
 impl UNet {
@@ -194,6 +196,7 @@ impl UNet {
             conv_norm_out: group_norm(groups, ch[0], eps, vb.pp("conv_norm_out"))?,
             conv_out: conv3(vb.pp("conv_out"), ch[0], c.out_channels)?,
             self_attention,
+            interrupt: crate::Interrupt::new(),
             config,
         })
     }
@@ -229,6 +232,7 @@ impl UNet {
         let mut skips = vec![x.clone()];
         for block in &self.down {
             for (j, resnet) in block.resnets.iter().enumerate() {
+                self.interrupt.check()?;
                 x = resnet.forward(&x, Some(&emb))?;
                 if let Some(attn) = block.attentions.get(j) {
                     x = attn.forward(&x, context, mode)?;
@@ -241,6 +245,7 @@ impl UNet {
             }
         }
         if let Some(mid) = &self.mid {
+            self.interrupt.check()?;
             x = mid.resnet_in.forward(&x, Some(&emb))?;
             x = mid.attention.forward(&x, context, mode)?;
             x = mid.resnet_out.forward(&x, Some(&emb))?;
@@ -250,6 +255,7 @@ impl UNet {
                 let skip = skips
                     .pop()
                     .ok_or_else(|| ModelError::Invalid("UNet skip connections ran out".into()))?;
+                self.interrupt.check()?;
                 x = resnet.forward(&Tensor::cat(&[&x, &skip], 1)?, Some(&emb))?;
                 if let Some(attn) = block.attentions.get(j) {
                     x = attn.forward(&x, context, mode)?;

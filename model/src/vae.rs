@@ -70,6 +70,9 @@ pub struct Vae {
     quant_conv: Conv2d,
     post_quant_conv: Conv2d,
     decoder: Decoder,
+    /// Checked before every resnet block: full-resolution blocks of a large frame are the
+    /// slowest steps of a prediction.
+    pub interrupt: crate::Interrupt,
 }
 
 impl Vae {
@@ -141,6 +144,7 @@ impl Vae {
             post_quant_conv: conv1x1(vb.pp("post_quant_conv"), lat, lat)?,
             encoder,
             decoder,
+            interrupt: crate::Interrupt::new(),
             config,
         })
     }
@@ -160,6 +164,7 @@ impl Vae {
         let mut x = e.conv_in.forward(image)?;
         for (resnets, ds) in &e.down {
             for r in resnets {
+                self.interrupt.check()?;
                 x = r.forward(&x, None)?;
             }
             if let Some(ds) = ds {
@@ -178,6 +183,7 @@ impl Vae {
         let mut x = d.mid.forward(&d.conv_in.forward(&x)?)?;
         for (resnets, us) in &d.up {
             for r in resnets {
+                self.interrupt.check()?;
                 x = r.forward(&x, None)?;
             }
             if let Some(us) = us {

@@ -96,6 +96,8 @@ pub enum DaemonError {
     Iceoryx { what: &'static str, detail: String },
     #[error("{0}")]
     Transport(#[from] didsee_proto::transport::TransportError),
+    #[error("could not start the signal watcher thread: {0}")]
+    Thread(std::io::Error),
 }
 
 /// Names the iceoryx2 call that failed.
@@ -167,6 +169,9 @@ pub fn serve(
         None => None,
     };
 
+    let watcher = stop::StopWatcher::start().map_err(DaemonError::Thread)?;
+    backend.set_interrupt(watcher.stop.clone());
+
     info!(
         service = %config.service,
         backend = backend.name(),
@@ -208,6 +213,7 @@ pub fn serve(
         };
         match woke {
             Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => break,
+            Ok(_) if watcher.stopping() => break,
             Ok(_) => {}
             Err(e) => return Err(e).ice("waitset wait"),
         }
