@@ -259,3 +259,37 @@ fn sigterm_during_a_long_request_stops_the_daemon_promptly() {
     // Generous against a loaded CI machine; the request alone runs far longer.
     assert!(took < std::time::Duration::from_secs(5), "{took:?}");
 }
+
+/// A frame whose estimated memory exceeds `--max-memory` is refused at once with a message
+/// naming the estimate and the budget, and the daemon keeps serving frames that fit. (The
+/// tiny model attends at half resolution: a 640x480 frame would need hundreds of GiB.)
+#[test]
+fn a_frame_over_the_memory_budget_is_refused_at_once() {
+    let service = unique_service("budget");
+    let model = tiny_model();
+    let model = model.to_str().unwrap();
+    let _daemon = start_daemon(
+        &service,
+        &["--backend", "didsee", "--model", model, "--max-memory", "1"],
+    );
+    let mut client = Client::connect(&service).unwrap();
+    let (rgb, depth_mm) = frame_data(640, 480, false);
+    let t = std::time::Instant::now();
+    let err = client
+        .complete(&Frame::realsense(640, 480, &rgb, &depth_mm, 0.001))
+        .unwrap_err()
+        .to_string();
+    eprintln!("refused in {:?}: {err}", t.elapsed());
+    assert!(
+        err.contains("OverMemoryBudget")
+            && err.contains("GiB")
+            && err.contains("1.00 GiB")
+            && err.contains("--max-memory"),
+        "{err}"
+    );
+    let (rgb, depth_mm) = frame_data(64, 48, false);
+    let done = client
+        .complete(&Frame::realsense(64, 48, &rgb, &depth_mm, 0.001))
+        .unwrap();
+    assert_eq!(done.depth_m.len(), 64 * 48);
+}

@@ -74,6 +74,12 @@ pub trait Backend {
     /// long checks it and fails the call early. Backends that answer quickly ignore it.
     fn set_interrupt(&mut self, _flag: Arc<AtomicBool>) {}
 
+    /// Peak bytes (beyond what is resident) of one call on `frames` frames of `width` x
+    /// `height`, when the backend can tell; the daemon refuses frames over its budget.
+    fn estimate_peak_bytes(&self, _width: usize, _height: usize, _frames: usize) -> Option<u64> {
+        None
+    }
+
     /// Completes several frames of one size; models batch them into one call. `outs` has one
     /// cleared output per input.
     fn complete_batch(

@@ -170,6 +170,10 @@ impl Backend for ModelBackend {
         &self.name
     }
 
+    fn estimate_peak_bytes(&self, width: usize, height: usize, frames: usize) -> Option<u64> {
+        Some(self.model.estimate_peak_bytes(width, height, frames))
+    }
+
     fn set_interrupt(&mut self, flag: std::sync::Arc<std::sync::atomic::AtomicBool>) {
         self.model
             .set_interrupt(didsee_model::Interrupt::from(flag));

@@ -16,6 +16,7 @@ pub mod folder;
 pub mod interrupt;
 pub mod kernels;
 pub mod layers;
+pub mod memory;
 pub mod pipeline;
 pub mod schedule;
 pub mod sd2;

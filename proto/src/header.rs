@@ -140,6 +140,9 @@ pub enum Status {
     BackendError = 10,
     /// The daemon's queue for this client is full.
     Busy = 11,
+    /// The frame would need more memory than the daemon's budget (`didsee serve
+    /// --max-memory`); the message gives the estimate and the budget.
+    OverMemoryBudget = 12,
 }
 
 impl Status {
@@ -158,6 +161,7 @@ impl Status {
             9 => InvalidFlags,
             10 => BackendError,
             11 => Busy,
+            12 => OverMemoryBudget,
             _ => return None,
         })
     }

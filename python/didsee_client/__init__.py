@@ -4,6 +4,7 @@ from .client import Client, Completed
 from .errors import (
     BackendError,
     Busy,
+    OverMemoryBudget,
     DaemonTimeout,
     DaemonUnavailable,
     DidseeError,
@@ -38,6 +39,7 @@ __all__ = [
     "InvalidFlags",
     "BackendError",
     "Busy",
+    "OverMemoryBudget",
     "depth_to_mm_u16",
     "depth_to_point_cloud",
     "intrinsics_from_camera_info",

@@ -45,6 +45,7 @@ InvalidDepthScale = REJECTIONS[8]
 InvalidFlags = REJECTIONS[9]
 BackendError = REJECTIONS[10]
 Busy = REJECTIONS[11]
+OverMemoryBudget = REJECTIONS[12]
 
 
 def rejection(status: int, message: str) -> RequestRejected:

@@ -51,6 +51,7 @@ STATUS_NAMES = {
     9: "InvalidFlags",
     10: "BackendError",
     11: "Busy",
+    12: "OverMemoryBudget",
 }
 
 

@@ -83,6 +83,11 @@ pub struct ServeArgs {
     /// client maps the same, bounded segment; larger requests are refused naming this flag.
     #[arg(long, default_value = "1920x1080", value_name = "WxH")]
     max_frame: String,
+    /// Memory a request may need beyond the resident model, in GiB (the backend's estimate
+    /// from its config and the frame size): larger frames are refused, batches cut to fit.
+    /// Default: half of the memory available when the daemon starts.
+    #[arg(long, value_name = "GIB")]
+    max_memory: Option<f64>,
     /// Most same-size requests run in one backend call.
     #[arg(long, default_value_t = 4)]
     max_batch: usize,
@@ -103,6 +108,15 @@ pub fn run(a: ServeArgs) -> Result<()> {
         return Err(anyhow!("--max-batch {}: must be in 1..=64", a.max_batch));
     }
     let (max_w, max_h) = parse_max_frame(&a.max_frame)?;
+    let max_memory = match a.max_memory {
+        Some(g) if g.is_finite() && g > 0.0 => (g * f64::from(1u32 << 30)) as u64,
+        Some(g) => {
+            return Err(anyhow!(
+                "--max-memory {g}: must be a positive number of GiB"
+            ))
+        }
+        None => available_memory_bytes()? / 2,
+    };
     let backend = build(&a.backend.spec())?;
     let config = DaemonConfig {
         limits: didsee_proto::Limits::with_max_frame(max_w, max_h),
@@ -110,6 +124,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
         max_clients: a.max_clients,
         stream_topic: a.stream,
         max_batch: a.max_batch,
+        max_memory: Some(max_memory),
         spin: std::time::Duration::from_micros(a.spin_us),
         ..Default::default()
     };
@@ -131,4 +146,15 @@ fn parse_max_frame(s: &str) -> Result<(u32, u32)> {
             "--max-frame {s}: expected WIDTHxHEIGHT with both in 1..=4096, e.g. 1920x1080"
         )),
     }
+}
+
+/// MemAvailable of /proc/meminfo, in bytes.
+fn available_memory_bytes() -> Result<u64> {
+    let info = std::fs::read_to_string("/proc/meminfo")
+        .map_err(|e| anyhow!("reading /proc/meminfo for the default --max-memory: {e}"))?;
+    info.lines()
+        .find_map(|l| l.strip_prefix("MemAvailable:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+        .map(|kib| kib * 1024)
+        .ok_or_else(|| anyhow!("/proc/meminfo has no MemAvailable line: pass --max-memory GIB"))
 }

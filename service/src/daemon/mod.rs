@@ -65,6 +65,9 @@ pub struct DaemonConfig {
     pub shm_dir: PathBuf,
     /// Most same-size requests (of different clients, in turn) run in one backend call.
     pub max_batch: usize,
+    /// Bytes a backend call may need beyond the resident model (its estimate): larger frames
+    /// are refused, batches are cut to fit. `None`: no budget.
+    pub max_memory: Option<u64>,
     /// After a request, keep polling this long before sleeping on the WaitSet again: a
     /// client in a loop sends its next frame within this window and is picked up without
     /// the cost of a wake-up (zero: always sleep).
@@ -81,6 +84,7 @@ impl Default for DaemonConfig {
             housekeeping: Duration::from_millis(250),
             shm_dir: PathBuf::from("/dev/shm"),
             max_batch: 4,
+            max_memory: None,
             spin: Duration::from_micros(500),
         }
     }
@@ -177,6 +181,7 @@ pub fn serve(
         backend = backend.name(),
         max_clients,
         stream = ?config.stream_topic,
+        max_memory_mib = config.max_memory.map(|b| b >> 20),
         "serving"
     );
     on_ready();
@@ -233,8 +238,16 @@ pub fn serve(
         if let Some(q) = queue.pop() {
             busy = true;
             let key = batch_key(q.request.user_header());
+            let (w, h) = (key.0 as usize, key.1 as usize);
+            let max_batch = respond::frames_within_budget(
+                backend.as_ref(),
+                w,
+                h,
+                config.max_batch.max(1),
+                config.max_memory,
+            );
             let mut batch = vec![q];
-            while batch.len() < config.max_batch.max(1) {
+            while batch.len() < max_batch {
                 match queue.pop_if(|c| batch_key(c.request.user_header()) == key) {
                     Some(q) => batch.push(q),
                     None => break,
@@ -255,6 +268,7 @@ pub fn serve(
                 &service,
                 &reply,
                 &config.limits,
+                config.max_memory,
                 backend.as_mut(),
                 &mut scratch,
                 &mut counters,
@@ -317,6 +331,7 @@ fn serve_batch(
     service: &RequestResponse,
     reply: &Notifier<Ipc>,
     limits: &Limits,
+    max_memory: Option<u64>,
     backend: &mut dyn Backend,
     scratch: &mut Scratch,
     counters: &mut Counters,
@@ -361,10 +376,13 @@ fn serve_batch(
             );
             match prepared {
                 Prepared::Done(o) => outcomes[i] = Some(o),
-                Prepared::Frame(job) => {
-                    jobs.push(job);
-                    job_of.push(i);
-                }
+                Prepared::Frame(job) => match job.memory_refusal(&*backend, max_memory) {
+                    None => {
+                        jobs.push(job);
+                        job_of.push(i);
+                    }
+                    refused => outcomes[i] = refused,
+                },
             }
         }
         if !jobs.is_empty() {

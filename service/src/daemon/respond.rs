@@ -155,6 +155,55 @@ pub struct FrameJob<'a> {
     queue_wait: Duration,
 }
 
+impl FrameJob<'_> {
+    /// The answer refusing this frame when the backend estimates that it alone needs more
+    /// than `budget` bytes.
+    pub fn memory_refusal(&self, backend: &dyn Backend, budget: Option<u64>) -> Option<Outcome> {
+        let (w, h) = (self.valid.layout.width, self.valid.layout.height);
+        let budget = budget?;
+        match backend.estimate_peak_bytes(w, h, 1) {
+            Some(need) if need > budget => Some(error_outcome(
+                &self.header,
+                &ProtocolError::new(
+                    Status::OverMemoryBudget,
+                    format!(
+                        "width x height: {w}x{h} needs about {:.2} GiB with this model, more than \
+                         the daemon's memory budget of {:.2} GiB (didsee serve --max-memory)",
+                        gib(need),
+                        gib(budget)
+                    ),
+                ),
+            )),
+            _ => None,
+        }
+    }
+}
+
+fn gib(bytes: u64) -> f64 {
+    bytes as f64 / f64::from(1u32 << 30)
+}
+
+/// How many frames of `width` x `height` may share one backend call within `budget`.
+pub fn frames_within_budget(
+    backend: &dyn Backend,
+    width: usize,
+    height: usize,
+    max_batch: usize,
+    budget: Option<u64>,
+) -> usize {
+    let Some(budget) = budget else {
+        return max_batch;
+    };
+    (1..=max_batch)
+        .take_while(|&n| {
+            backend
+                .estimate_peak_bytes(width, height, n)
+                .is_none_or(|need| need <= budget)
+        })
+        .last()
+        .unwrap_or(1)
+}
+
 /// A request after validation: answered already (error, status), or a frame to compute.
 pub enum Prepared<'a> {
     Done(Outcome),
