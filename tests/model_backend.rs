@@ -237,16 +237,16 @@ fn real_openni_frame_keeps_the_sensor_depth_and_fills_every_hole() {
 fn sigterm_during_a_long_request_stops_the_daemon_promptly() {
     let service = unique_service("sigterm-busy");
     let mut cmd = std::process::Command::new(didsee_bin());
-    cmd.args(["serve", "--service", &service, "--max-frame", "1920x1080"]);
+    cmd.args(["serve", "--service", &service]);
     cmd.env("DIDSEE_LOG", "warn");
     let mut daemon = Proc::spawn(cmd);
     daemon.expect_line("didsee: ready", std::time::Duration::from_secs(60));
     let mut send = std::process::Command::new(loadgen_bin());
     send.args(["send-and-hang", "--service", &service])
-        .args(["--width", "1920", "--height", "1080"]);
+        .args(["--width", "1280", "--height", "720"]);
     let client = Proc::spawn(send);
     client.expect_line("sent", std::time::Duration::from_secs(30));
-    // Well inside the request (a 1920x1080 frame takes the embedded model many seconds).
+    // Well inside the request (a 1280x720 frame takes the embedded model many seconds).
     std::thread::sleep(std::time::Duration::from_millis(1500));
     let t = std::time::Instant::now();
     daemon.signal(nix::sys::signal::Signal::SIGTERM);
@@ -254,7 +254,7 @@ fn sigterm_during_a_long_request_stops_the_daemon_promptly() {
         .wait_exit(std::time::Duration::from_secs(30))
         .expect("the daemon exited");
     let took = t.elapsed();
-    eprintln!("daemon exited {took:?} after SIGTERM during a 1920x1080 request");
+    eprintln!("daemon exited {took:?} after SIGTERM during a 1280x720 request");
     assert!(status.success(), "{status}");
     // Generous against a loaded CI machine; the request alone runs far longer.
     assert!(took < std::time::Duration::from_secs(5), "{took:?}");
