@@ -390,3 +390,53 @@ fn shared_memory_stays_bounded_by_the_largest_frame() {
         String::from_utf8_lossy(&limited.stderr)
     );
 }
+
+/// A 64 MB /dev/shm (Docker's default), made in a private mount namespace: the default daemon
+/// refuses to start with a message that says how much it needs and which flags need less
+/// (never a SIGBUS later), and a daemon sized to fit serves frames there.
+#[test]
+fn a_small_dev_shm_is_a_clear_startup_error_or_a_served_frame() {
+    let probe = Command::new("unshare").args(["--mount", "true"]).output();
+    if !probe.is_ok_and(|o| o.status.success()) {
+        eprintln!("skipped: this user cannot make a mount namespace (unshare --mount)");
+        return;
+    }
+    let service = unique_service("small-shm");
+    let script = format!(
+        r#"set -u
+mount -t tmpfs -o size=64m tmpfs /dev/shm || exit 90
+{didsee} serve --backend fill --service {service}
+echo "default exit $?"
+{didsee} serve --backend fill --service {service} --max-frame 320x240 --max-clients 2 &
+daemon=$!
+for i in $(seq 100); do
+  {loadgen} roundtrip --service {service} --requests 3 --width 320 --height 240 2>/dev/null && break
+  sleep 0.1
+done
+kill -TERM $daemon
+wait $daemon
+echo "sized exit $?""#,
+        didsee = didsee_bin().display(),
+        loadgen = loadgen_bin().display(),
+    );
+    let out = Command::new("unshare")
+        .args(["--mount", "bash", "-c", &script])
+        .env("DIDSEE_LOG", "warn")
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "{stdout}\n{stderr}");
+    assert!(stdout.contains("default exit 1"), "{stdout}\n{stderr}");
+    assert!(
+        stderr.contains("/dev/shm has 64 MiB free") && stderr.contains("--max-frame"),
+        "{stderr}"
+    );
+    assert!(
+        stdout.contains("ok 3"),
+        "the sized daemon served: {stdout}\n{stderr}"
+    );
+    assert!(stdout.contains("sized exit 0"), "{stdout}\n{stderr}");
+}
