@@ -147,7 +147,8 @@ fn single_step_pipeline_matches_diffusers() {
         &Device::Cpu,
     )
     .unwrap();
-    let e_sem = max_abs_diff(&sem, &r["semantic_decoded"]);
+    // The class image is read clamped to [-1, 1], as diffusers clamps a decoded image.
+    let e_sem = max_abs_diff(&sem, &r["semantic_decoded"].clamp(-1f32, 1f32).unwrap());
     eprintln!("pipeline (23x19, padded) depth max abs error {e_depth:e} m, semantic {e_sem:e}");
     assert!(e_depth < 1e-4 && e_sem < 1e-4, "{e_depth} {e_sem}");
     // Batched: two requests in one call give each the same answer as alone.
