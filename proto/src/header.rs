@@ -412,10 +412,10 @@ mod tests {
 
     #[test]
     fn wire_enums_round_trip() {
-        for v in 0..12 {
+        for v in 0..13 {
             assert_eq!(Status::from_wire(v).map(|s| s as u32), Some(v));
         }
-        assert_eq!(Status::from_wire(12), None);
+        assert_eq!(Status::from_wire(13), None);
         assert_eq!(ColorEncoding::from_wire(0), None);
         assert_eq!(DepthEncoding::from_wire(3), None);
     }
