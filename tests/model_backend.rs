@@ -146,11 +146,7 @@ fn bad_model_folder_is_refused_with_the_file_named() {
 #[test]
 fn default_daemon_serves_the_embedded_model() {
     let service = unique_service("embedded");
-    let mut cmd = std::process::Command::new(didsee_bin());
-    cmd.args(["serve", "--service", &service]);
-    cmd.env("DIDSEE_LOG", "warn");
-    let _daemon = Proc::spawn(cmd);
-    _daemon.expect_line("didsee: ready", std::time::Duration::from_secs(60));
+    let _daemon = start_default_daemon(&service);
     let (w, h) = (320u32, 240u32);
     let (rgb, depth_mm) = frame_data(w as usize, h as usize, true);
     let frame = Frame::realsense(w, h, &rgb, &depth_mm, 0.001).with_semantic();
@@ -173,11 +169,7 @@ fn real_openni_frame_keeps_the_sensor_depth_and_fills_every_hole() {
     use didsee_lab::io::read::{depth_file, depth_u16, DepthFile};
     let fixture = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/openni-bookshelf");
     let service = unique_service("openni");
-    let mut cmd = std::process::Command::new(didsee_bin());
-    cmd.args(["serve", "--service", &service]);
-    cmd.env("DIDSEE_LOG", "warn");
-    let daemon = Proc::spawn(cmd);
-    daemon.expect_line("didsee: ready", std::time::Duration::from_secs(60));
+    let _daemon = start_default_daemon(&service);
     let out = std::env::temp_dir().join(format!("didsee-openni-{}", std::process::id()));
     let status = std::process::Command::new(didsee_bin())
         .args(["complete", "--rgb"])
@@ -236,11 +228,7 @@ fn real_openni_frame_keeps_the_sensor_depth_and_fills_every_hole() {
 #[test]
 fn sigterm_during_a_long_request_stops_the_daemon_promptly() {
     let service = unique_service("sigterm-busy");
-    let mut cmd = std::process::Command::new(didsee_bin());
-    cmd.args(["serve", "--service", &service]);
-    cmd.env("DIDSEE_LOG", "warn");
-    let mut daemon = Proc::spawn(cmd);
-    daemon.expect_line("didsee: ready", std::time::Duration::from_secs(60));
+    let mut daemon = start_default_daemon(&service);
     let mut send = std::process::Command::new(loadgen_bin());
     send.args(["send-and-hang", "--service", &service])
         .args(["--width", "1280", "--height", "720"]);

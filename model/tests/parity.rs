@@ -21,6 +21,17 @@ fn reference(name: &str) -> HashMap<String, Tensor> {
     read_tensors(&fixtures().join("reference").join(name), &Device::Cpu).unwrap()
 }
 
+/// A `width` x `height` frame of these buffers in the paper's [0.3, 1.5] m range.
+fn frame<'a>(width: usize, height: usize, rgb: &'a [u8], depth: &'a [f32]) -> FrameInput<'a> {
+    FrameInput {
+        width,
+        height,
+        rgb,
+        depth_m: depth,
+        range_m: [0.3, 1.5],
+    }
+}
+
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
     assert_eq!(a.dims(), b.dims(), "shapes");
     (a - b)
@@ -131,13 +142,7 @@ fn single_step_pipeline_matches_diffusers() {
         .collect();
     let depth: Vec<f32> = r["depth_m"].flatten_all().unwrap().to_vec1().unwrap();
     let (h, w) = (23, 19);
-    let frame = FrameInput {
-        width: w,
-        height: h,
-        rgb: &rgb,
-        depth_m: &depth,
-        range_m: [0.3, 1.5],
-    };
+    let frame = frame(w, h, &rgb, &depth);
     let (out, _) = model.predict(&[frame], true).unwrap();
     let pred = Tensor::from_vec(out[0].depth_m.clone(), (h, w), &Device::Cpu).unwrap();
     let e_depth = max_abs_diff(&pred, &r["pred_depth_m"]);
@@ -288,13 +293,7 @@ fn init_from_sd2_converts_a_stock_folder() {
         let model = DidSee::load(&out, &Device::Cpu, &LoadOptions::default()).unwrap();
         let rgb = vec![100u8; 16 * 12 * 3];
         let depth = vec![0.8f32; 16 * 12];
-        let frame = FrameInput {
-            width: 16,
-            height: 12,
-            rgb: &rgb,
-            depth_m: &depth,
-            range_m: [0.3, 1.5],
-        };
+        let frame = frame(16, 12, &rgb, &depth);
         let (res, _) = model.predict(&[frame], true).unwrap();
         assert!(res[0].depth_m.iter().all(|d| (0.3..=1.5).contains(d)));
     }
@@ -433,13 +432,7 @@ fn a_context_border_is_added_around_the_frame_and_cropped_back() {
     // Both models answer with the frame's size; the border changes what the model sees.
     let rgb: Vec<u8> = (0..120 * 3).map(|i| (i * 7 % 256) as u8).collect();
     let depth: Vec<f32> = (0..120).map(|i| 0.4 + i as f32 / 200.0).collect();
-    let f = FrameInput {
-        width: 12,
-        height: 10,
-        rgb: &rgb,
-        depth_m: &depth,
-        range_m: [0.3, 1.5],
-    };
+    let f = frame(12, 10, &rgb, &depth);
     let (a, _) = plain.predict(&[f], true).unwrap();
     let (b, _) = padded.predict(&[f], true).unwrap();
     assert_eq!(b[0].depth_m.len(), 120);
@@ -476,13 +469,7 @@ fn tiny_depth(edit: impl Fn(&Path)) -> Result<Vec<f32>, String> {
     let model = model.map_err(|e| e.to_string())?;
     let rgb: Vec<u8> = (0..64 * 3).map(|i| (i * 5 % 256) as u8).collect();
     let depth: Vec<f32> = (0..64).map(|i| 0.4 + i as f32 / 100.0).collect();
-    let f = FrameInput {
-        width: 8,
-        height: 8,
-        rgb: &rgb,
-        depth_m: &depth,
-        range_m: [0.3, 1.5],
-    };
+    let f = frame(8, 8, &rgb, &depth);
     let (out, _) = model.predict(&[f], false).map_err(|e| e.to_string())?;
     Ok(out[0].depth_m.clone())
 }
@@ -549,13 +536,7 @@ fn multi_step_ddim_runs_and_differs_from_single_step() {
     .unwrap();
     let rgb = vec![90u8; 12 * 10 * 3];
     let depth: Vec<f32> = (0..120).map(|i| 0.4 + i as f32 / 200.0).collect();
-    let f = FrameInput {
-        width: 12,
-        height: 10,
-        rgb: &rgb,
-        depth_m: &depth,
-        range_m: [0.3, 1.5],
-    };
+    let f = frame(12, 10, &rgb, &depth);
     let (a, _) = one.predict(&[f], false).unwrap();
     let (b, _) = four.predict(&[f], false).unwrap();
     assert!(b[0].depth_m.iter().all(|d| d.is_finite()));

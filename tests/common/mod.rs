@@ -118,6 +118,17 @@ pub fn start_daemon(service: &str, extra: &[&str]) -> Proc {
     p
 }
 
+/// Starts `didsee serve` with no backend flags (the embedded model) on `service` and waits
+/// until it is ready.
+pub fn start_default_daemon(service: &str) -> Proc {
+    let mut cmd = Command::new(didsee_bin());
+    cmd.args(["serve", "--service", service]);
+    cmd.env("DIDSEE_LOG", "warn");
+    let p = Proc::spawn(cmd);
+    p.expect_line("didsee: ready", Duration::from_secs(60));
+    p
+}
+
 pub fn loadgen(args: &[&str]) -> Command {
     let mut cmd = Command::new(loadgen_bin());
     cmd.args(args);
