@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 
 use didsee_proto::transport::{Ipc, RequestResponse};
 use didsee_proto::DaemonStatus;
-use didsee_proto::{Limits, RequestHeader, ResponseHeader, Status, PROTOCOL_VERSION};
+use didsee_proto::{Limits, RequestHeader, ResponseHeader, PROTOCOL_VERSION};
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::identifiers::UniqueClientId;
 use iceoryx2::port::notifier::Notifier;
@@ -407,16 +407,9 @@ fn serve_batch(
             counters.served += 1;
         } else {
             counters.rejected += 1;
-            let status = outcome
-                .header
-                .status()
-                .map_or_else(|| outcome.header.status.to_string(), |s| format!("{s:?}"));
-            counters.rejections.record(
-                &status,
-                h.request_id,
-                &outcome.header.error_message(),
-                Instant::now(),
-            );
+            counters
+                .rejections
+                .record_answer(&outcome.header, Instant::now());
         }
         if let Err(e) = respond_to(&q.request, outcome, scratch) {
             warn!("could not answer request {}: {e}", h.request_id);
@@ -547,15 +540,7 @@ fn stream_once(
         Vec::new,
     );
     drop(sample);
-    if let Some(status) = outcome.header.status().filter(|&s| s != Status::Ok) {
-        let message = outcome.header.error_message();
-        rejections.record(
-            &format!("{status:?}"),
-            h.request_id,
-            &message,
-            Instant::now(),
-        );
-    }
+    rejections.record_answer(&outcome.header, Instant::now());
     let published = publish!(s.completed, outcome, scratch);
     match published {
         Ok(_) => {

@@ -5,6 +5,7 @@
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
+use didsee_proto::ResponseHeader;
 use tracing::warn;
 
 pub struct RejectionLog {
@@ -34,6 +35,17 @@ impl RejectionLog {
         }
         *self.window.entry(status.to_string()).or_default() += 1;
         *self.totals.entry(status.to_string()).or_default() += 1;
+    }
+
+    /// Counts `answer` when it is a rejection (a non-zero status), named by its status.
+    pub fn record_answer(&mut self, answer: &ResponseHeader, now: Instant) {
+        if answer.status == 0 {
+            return;
+        }
+        let status = answer
+            .status()
+            .map_or_else(|| answer.status.to_string(), |s| format!("{s:?}"));
+        self.record(&status, answer.request_id, &answer.error_message(), now);
     }
 
     /// Ends the interval when it is over: one summary line for the rejections not yet logged.
@@ -99,6 +111,18 @@ mod tests {
         assert!(lines <= 12, "{lines} lines");
         assert_eq!(log.totals["InvalidDimensions"], 50_000);
         assert_eq!(log.totals["InvalidFlags"], 50_000);
+    }
+
+    #[test]
+    fn answers_are_counted_by_their_status_name_and_ok_is_not() {
+        let t0 = Instant::now();
+        let mut log = RejectionLog::new(Duration::from_secs(10), t0);
+        let mut answer = ResponseHeader::default();
+        log.record_answer(&answer, t0);
+        assert!(log.totals.is_empty());
+        answer.status = didsee_proto::Status::OverMemoryBudget as u32;
+        log.record_answer(&answer, t0);
+        assert_eq!(log.totals["OverMemoryBudget"], 1);
     }
 
     #[test]
