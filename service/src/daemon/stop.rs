@@ -23,7 +23,11 @@ pub struct StopWatcher {
 
 impl StopWatcher {
     pub fn start() -> std::io::Result<Self> {
-        let stop = Arc::new(AtomicBool::new(false));
+        // iceoryx2 installs its signal handlers on first use, not when the node is created:
+        // without this call a SIGTERM right after the ready line would find the default
+        // action and kill the process before the watcher thread first looks.
+        let early = SignalHandler::termination_requested();
+        let stop = Arc::new(AtomicBool::new(early));
         let done = Arc::new(AtomicBool::new(false));
         let (s, d) = (stop.clone(), done.clone());
         let thread = std::thread::Builder::new()
@@ -31,7 +35,7 @@ impl StopWatcher {
             .spawn(move || {
                 while !d.load(Ordering::Relaxed) {
                     // Reading the flag clears it (iceoryx2 swaps it out)...
-                    if SignalHandler::termination_requested() {
+                    if s.load(Ordering::Relaxed) || SignalHandler::termination_requested() {
                         s.store(true, Ordering::Relaxed);
                         // ...so raise the signal again for the WaitSet, which then ends the
                         // main loop as for any other termination request.
