@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use common::*;
 use didsee_client::proto::DepthRange;
-use didsee_client::{Client, Frame};
+use didsee_client::{Client, CompletedSubscriber, Frame, FramePublisher};
 
 fn tiny_model() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-didsee")
@@ -280,4 +280,52 @@ fn a_frame_over_the_memory_budget_is_refused_at_once() {
         .complete(&Frame::realsense(64, 48, &rgb, &depth_mm, 0.001))
         .unwrap();
     assert_eq!(done.depth_m.len(), 64 * 48);
+}
+
+/// A streamed frame goes through the same budget: refused at once, published with its status,
+/// and counted as rejected, not completed.
+#[test]
+fn a_streamed_frame_over_the_memory_budget_is_refused_at_once() {
+    let service = unique_service("budget-stream");
+    let topic = format!("{service}/camera");
+    let model = tiny_model();
+    let model = model.to_str().unwrap();
+    let _daemon = start_daemon(
+        &service,
+        &[
+            "--backend",
+            "didsee",
+            "--model",
+            model,
+            "--max-memory",
+            "1",
+            "--stream",
+            &topic,
+        ],
+    );
+    let subscriber = CompletedSubscriber::new(&topic).unwrap();
+    let mut publisher = FramePublisher::new(&topic).unwrap();
+    let (rgb, depth_mm) = frame_data(640, 480, false);
+    let t = std::time::Instant::now();
+    publisher
+        .publish(&Frame::realsense(640, 480, &rgb, &depth_mm, 0.001))
+        .unwrap();
+    let answer = subscriber
+        .next_newest(std::time::Duration::from_secs(30))
+        .unwrap()
+        .expect("an answer to the streamed frame");
+    eprintln!("streamed frame refused in {:?}", t.elapsed());
+    let err = match answer.view() {
+        Ok(_) => panic!("the streamed frame was not refused"),
+        Err(e) => e.to_string(),
+    };
+    assert!(
+        err.contains("OverMemoryBudget") && err.contains("--max-memory"),
+        "{err}"
+    );
+    let (_, text) = status(&service);
+    assert!(
+        text.contains("0 frames completed, 0 dropped (newest frame won), 1 rejected"),
+        "{text}"
+    );
 }

@@ -19,8 +19,11 @@ pub struct DaemonStatus {
     pub requests_rejected_by_status: std::collections::BTreeMap<String, u64>,
     /// Requests dropped because their client had gone before they ran.
     pub requests_dropped: u64,
-    /// Streaming mode: topic, frames completed, frames dropped (newest frame won).
+    /// Streaming mode: topic, frames completed, frames dropped (newest frame won), frames
+    /// answered with an error status (not counted as completed).
     pub stream_topic: Option<String>,
     pub stream_frames_completed: u64,
     pub stream_frames_dropped: u64,
+    #[serde(default)]
+    pub stream_frames_rejected: u64,
 }

@@ -28,8 +28,8 @@ pub fn run(service: &str) -> Result<()> {
     }
     if let Some(t) = &s.stream_topic {
         println!(
-            "stream '{t}':     {} frames completed, {} dropped (newest frame won)",
-            s.stream_frames_completed, s.stream_frames_dropped
+            "stream '{t}':     {} frames completed, {} dropped (newest frame won), {} rejected",
+            s.stream_frames_completed, s.stream_frames_dropped, s.stream_frames_rejected
         );
     }
     Ok(())

@@ -279,6 +279,7 @@ pub fn serve(
             busy |= stream_once(
                 s,
                 &config.limits,
+                config.max_memory,
                 backend.as_mut(),
                 &mut scratch,
                 &mut counters.rejections,
@@ -502,6 +503,7 @@ fn notify_client(reply: &Notifier<Ipc>, listener: u128) {
 fn stream_once(
     s: &mut Stream,
     limits: &Limits,
+    max_memory: Option<u64>,
     backend: &mut dyn Backend,
     scratch: &mut Scratch,
     rejections: &mut RejectionLog,
@@ -537,14 +539,21 @@ fn stream_once(
         backend,
         scratch,
         received_at.elapsed(),
+        max_memory,
         Vec::new,
     );
     drop(sample);
     rejections.record_answer(&outcome.header, Instant::now());
+    // A refused frame is published too (its subscribers see the status), but not completed.
+    let refused = outcome.header.status != 0;
     let published = publish!(s.completed, outcome, scratch);
     match published {
         Ok(_) => {
-            s.frames_completed += 1;
+            if refused {
+                s.frames_rejected += 1;
+            } else {
+                s.frames_completed += 1;
+            }
             let _ = s.completed_ready.notify();
         }
         Err(e) => warn!("could not publish completed frame: {e}"),
@@ -575,6 +584,7 @@ fn status_json(
         stream_topic: stream.map(|s| s.topic.clone()),
         stream_frames_completed: stream.map_or(0, |s| s.frames_completed),
         stream_frames_dropped: stream.map_or(0, |s| s.frames_dropped),
+        stream_frames_rejected: stream.map_or(0, |s| s.frames_rejected),
     };
     serde_json::to_vec(&status).unwrap_or_default()
 }

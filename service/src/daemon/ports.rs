@@ -23,6 +23,8 @@ pub(super) struct Stream {
     pub last_seq: Option<u64>,
     pub frames_completed: u64,
     pub frames_dropped: u64,
+    /// Frames answered with an error status (invalid, over the memory budget).
+    pub frames_rejected: u64,
 }
 
 type StreamFactories = (FramesService, EventService, CompletedService, EventService);
@@ -165,6 +167,7 @@ impl Ports {
                 last_seq: None,
                 frames_completed: 0,
                 frames_dropped: 0,
+                frames_rejected: 0,
             });
             frames_ready = Some(ready.listener_builder().create().ice("frame listener")?);
         }

@@ -395,7 +395,8 @@ fn finish(
     }
 }
 
-/// Validates and runs one request (a batch of one).
+/// Validates and runs one request (a batch of one), refusing it over `max_memory`.
+#[allow(clippy::too_many_arguments)]
 pub fn handle(
     h: &RequestHeader,
     payload: &[u8],
@@ -403,17 +404,21 @@ pub fn handle(
     backend: &mut dyn Backend,
     scratch: &mut Scratch,
     queue_wait: Duration,
+    max_memory: Option<u64>,
     status_json: impl FnOnce() -> Vec<u8>,
 ) -> Outcome {
     match prepare(h, payload, limits, scratch, 0, queue_wait, status_json) {
         Prepared::Done(outcome) => outcome,
-        Prepared::Frame(job) => run_batch(std::slice::from_ref(&job), backend, scratch)
-            .pop()
-            .unwrap_or_else(|| {
-                error_outcome(
-                    h,
-                    &ProtocolError::new(Status::BackendError, "backend returned no answer"),
-                )
-            }),
+        Prepared::Frame(job) => match job.memory_refusal(&*backend, max_memory) {
+            Some(refusal) => refusal,
+            None => run_batch(std::slice::from_ref(&job), backend, scratch)
+                .pop()
+                .unwrap_or_else(|| {
+                    error_outcome(
+                        h,
+                        &ProtocolError::new(Status::BackendError, "backend returned no answer"),
+                    )
+                }),
+        },
     }
 }

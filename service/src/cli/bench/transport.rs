@@ -92,6 +92,7 @@ fn in_process_floor(w: u32, h: u32, n: usize) -> Row {
             &mut backend,
             &mut scratch,
             Duration::ZERO,
+            None,
             Vec::new,
         );
         response.resize(outcome.payload_len(), MaybeUninit::uninit());

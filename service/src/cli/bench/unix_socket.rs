@@ -37,6 +37,7 @@ pub(super) fn uds_server(listener: UnixListener) {
                     &mut backend,
                     &mut scratch,
                     Duration::ZERO,
+                    None,
                     Vec::new,
                 );
                 out.resize(outcome.payload_len(), MaybeUninit::<u8>::uninit());
