@@ -98,6 +98,56 @@ fn malformed_requests_are_answered_with_errors_and_the_daemon_keeps_serving() {
     assert!(text.contains("16 rejected"), "{text}");
 }
 
+/// A flood of rejected requests writes a summary per interval, not a line each, and a log
+/// that is not a terminal gets no colour codes.
+#[test]
+fn a_flood_of_rejections_writes_a_few_plain_log_lines() {
+    let service = unique_service("flood");
+    let log = std::env::temp_dir().join(format!("didsee-flood-{}.log", std::process::id()));
+    let mut cmd = Command::new(didsee_bin());
+    cmd.args(["serve", "--service", &service, "--backend", "fill"])
+        .env("DIDSEE_LOG", "info")
+        .env_remove("NO_COLOR")
+        .stderr(std::fs::File::create(&log).expect("log file"));
+    let mut child = cmd
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn the daemon");
+    let stdout = child.stdout.take().expect("stdout");
+    let mut lines = std::io::BufRead::lines(std::io::BufReader::new(stdout));
+    assert!(
+        lines.any(|l| l.is_ok_and(|l| l.contains("didsee: ready"))),
+        "the daemon did not start"
+    );
+    // 6250 rounds of the 16 malformed kinds: 100 000 rejections.
+    let out = run_ok(loadgen(&[
+        "malformed",
+        "--service",
+        &service,
+        "--rounds",
+        "6250",
+    ]));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("malformed ok"));
+    let (_, text) = status(&service);
+    assert!(text.contains("100000 rejected"), "{text}");
+    let _ = nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(child.id() as i32),
+        Signal::SIGTERM,
+    );
+    let _ = child.wait();
+    let written = std::fs::read_to_string(&log).expect("read the log");
+    let _ = std::fs::remove_file(&log);
+    let rejection_lines = written.lines().filter(|l| l.contains("reject")).count();
+    assert!(
+        (1..=10).contains(&rejection_lines),
+        "{rejection_lines} lines about rejections:\n{written}"
+    );
+    assert!(
+        !written.contains('\x1b'),
+        "colour codes in a log file:\n{written}"
+    );
+}
+
 #[test]
 fn second_daemon_on_the_same_service_is_refused() {
     let service = unique_service("second-daemon");

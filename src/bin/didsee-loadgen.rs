@@ -49,6 +49,9 @@ enum Mode {
     Malformed {
         #[arg(long)]
         service: String,
+        /// Sends the whole set this many times (a flood of rejections).
+        #[arg(long, default_value_t = 1)]
+        rounds: usize,
     },
     /// Completes a frame every 50 ms for `duration` seconds, printing "ok" or "error: ...".
     Survive {
@@ -166,6 +169,7 @@ fn send_and_hang(service: &str, w: u32, h: u32) -> Result<()> {
 
 fn expect_status(
     client: &mut Client,
+    print: bool,
     name: &str,
     len: usize,
     want: Status,
@@ -181,7 +185,9 @@ fn expect_status(
     let answer = raw.send()?.wait()?;
     let h = answer.header();
     let got = Status::from_wire(h.status);
-    say(format!("case {name}: {got:?} {}", h.error_message()));
+    if print {
+        say(format!("case {name}: {got:?} {}", h.error_message()));
+    }
     ensure!(
         got == Some(want),
         "case {name}: expected {want:?}, got {got:?}"
@@ -193,39 +199,45 @@ fn expect_status(
     Ok(())
 }
 
-fn malformed(service: &str) -> Result<()> {
-    let mut client = Client::connect(service)?;
+/// One request of each malformed kind, each answered with its own status (printed when
+/// `print`).
+fn malformed_set(client: &mut Client, print: bool) -> Result<()> {
     let good = RequestLayout::new(8, 8, DepthEncoding::U16Scaled).total_len;
     expect_status(
-        &mut client,
+        client,
+        print,
         "short payload",
         good - 7,
         Status::PayloadSizeMismatch,
         |_| {},
     )?;
     expect_status(
-        &mut client,
+        client,
+        print,
         "long payload",
         good + 100,
         Status::PayloadSizeMismatch,
         |_| {},
     )?;
     expect_status(
-        &mut client,
+        client,
+        print,
         "zero width",
         good,
         Status::InvalidDimensions,
         |h| h.width = 0,
     )?;
     expect_status(
-        &mut client,
+        client,
+        print,
         "huge height",
         good,
         Status::InvalidDimensions,
         |h| h.height = u32::MAX,
     )?;
     expect_status(
-        &mut client,
+        client,
+        print,
         "huge both",
         16,
         Status::InvalidDimensions,
@@ -235,49 +247,56 @@ fn malformed(service: &str) -> Result<()> {
         },
     )?;
     expect_status(
-        &mut client,
+        client,
+        print,
         "unknown colour",
         good,
         Status::InvalidEncoding,
         |h| h.color_encoding = 42,
     )?;
     expect_status(
-        &mut client,
+        client,
+        print,
         "unknown depth",
         good,
         Status::InvalidEncoding,
         |h| h.depth_encoding = 0,
     )?;
     expect_status(
-        &mut client,
+        client,
+        print,
         "nan fx",
         good,
         Status::InvalidIntrinsics,
         |h| h.set_intrinsics(f32::NAN, 500.0, 4.0, 4.0),
     )?;
     expect_status(
-        &mut client,
+        client,
+        print,
         "inf cy",
         good,
         Status::InvalidIntrinsics,
         |h| h.set_intrinsics(500.0, 500.0, 4.0, f32::INFINITY),
     )?;
     expect_status(
-        &mut client,
+        client,
+        print,
         "points without intrinsics",
         good,
         Status::InvalidIntrinsics,
         |h| h.flags = RequestFlags::WANT_POINTS,
     )?;
     expect_status(
-        &mut client,
+        client,
+        print,
         "nan scale",
         good,
         Status::InvalidDepthScale,
         |h| h.depth_scale_m_per_unit = f32::NAN,
     )?;
     expect_status(
-        &mut client,
+        client,
+        print,
         "bad range",
         good,
         Status::InvalidDepthRange,
@@ -288,36 +307,37 @@ fn malformed(service: &str) -> Result<()> {
         },
     )?;
     expect_status(
-        &mut client,
+        client,
+        print,
         "unknown flags",
         good,
         Status::InvalidFlags,
         |h| h.flags = 0xff00,
     )?;
     expect_status(
-        &mut client,
+        client,
+        print,
         "bad magic",
         good,
         Status::VersionMismatch,
         |h| h.magic = 7,
     )?;
     expect_status(
-        &mut client,
+        client,
+        print,
         "unknown kind",
         good,
         Status::UnknownKind,
         |h| h.kind = 77,
     )?;
     expect_status(
-        &mut client,
+        client,
+        print,
         "status with payload",
         3,
         Status::PayloadSizeMismatch,
         |h| h.kind = RequestKind::Status as u16,
     )?;
-    // After all of that the daemon still completes a valid frame.
-    roundtrip(service, 99, 1, 8, 8)?;
-    say("malformed ok");
     Ok(())
 }
 
@@ -449,7 +469,15 @@ fn main() -> Result<()> {
             width,
             height,
         } => send_and_hang(&service, width, height),
-        Mode::Malformed { service } => malformed(&service),
+        Mode::Malformed { service, rounds } => {
+            let mut client = Client::connect(&service)?;
+            (0..rounds).try_for_each(|round| malformed_set(&mut client, round == 0))?;
+            drop(client);
+            // After all of that the daemon still completes a valid frame.
+            roundtrip(&service, 99, 1, 8, 8)?;
+            say("malformed ok");
+            Ok(())
+        }
         Mode::Survive {
             service,
             duration,
