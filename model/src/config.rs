@@ -423,29 +423,35 @@ impl VaeConfig {
     }
 }
 
+// diffusers' DDIMScheduler defaults.
 fn default_train_steps() -> usize {
     1000
 }
 fn default_beta_start() -> f64 {
-    0.00085
+    0.0001
 }
 fn default_beta_end() -> f64 {
-    0.012
+    0.02
 }
 fn default_beta_schedule() -> String {
-    "scaled_linear".into()
+    "linear".into()
 }
 fn default_prediction() -> String {
-    "v_prediction".into()
+    "epsilon".into()
 }
 fn default_spacing() -> String {
     "leading".into()
 }
-fn default_offset() -> usize {
-    1
+fn default_one() -> f64 {
+    1.0
+}
+fn default_threshold_ratio() -> f64 {
+    0.995
 }
 
-/// `scheduler/scheduler_config.json` (DDIM).
+/// `scheduler/scheduler_config.json` (DDIM). An absent key means what it means to diffusers'
+/// `DDIMScheduler` (its defaults below, not SD2's values), so a folder gives the same result
+/// here and in diffusers.
 #[derive(Debug, Clone, Deserialize, serde::Serialize)]
 pub struct SchedulerConfig {
     #[serde(default = "default_train_steps")]
@@ -456,19 +462,56 @@ pub struct SchedulerConfig {
     pub beta_end: f64,
     #[serde(default = "default_beta_schedule")]
     pub beta_schedule: String,
+    /// Explicit betas instead of `beta_schedule` (one per training timestep).
+    #[serde(default)]
+    pub trained_betas: Option<Vec<f64>>,
     #[serde(default = "default_prediction")]
     pub prediction_type: String,
     #[serde(default)]
     pub rescale_betas_zero_snr: bool,
     #[serde(default = "default_spacing")]
     pub timestep_spacing: String,
-    #[serde(default = "default_offset")]
-    pub steps_offset: usize,
     #[serde(default)]
+    pub steps_offset: usize,
+    #[serde(default = "default_true")]
     pub set_alpha_to_one: bool,
+    /// Clamp the predicted x0 to [-clip_sample_range, clip_sample_range] at every step
+    /// (diffusers' default: true; DidSee folders say false).
+    #[serde(default = "default_true")]
+    pub clip_sample: bool,
+    #[serde(default = "default_one")]
+    pub clip_sample_range: f64,
+    /// Dynamic thresholding (Imagen): not implemented, so refused when true.
+    #[serde(default)]
+    pub thresholding: bool,
+    #[serde(default = "default_threshold_ratio")]
+    pub dynamic_thresholding_ratio: f64,
+    #[serde(default = "default_one")]
+    pub sample_max_value: f64,
 }
 
 impl SchedulerConfig {
+    /// A `scheduler_config.json` with every key diffusers' `save_pretrained` writes for a
+    /// `DDIMScheduler`: the keys of `value` as they are, absent ones with the value they
+    /// already had (the default), so diffusers and this loader read the file the same way
+    /// even where their defaults would differ.
+    pub fn completed_json(value: &serde_json::Value) -> Result<serde_json::Value> {
+        let config: SchedulerConfig = serde_json::from_value(value.clone()).map_err(|e| {
+            crate::ModelError::Invalid(format!("scheduler/scheduler_config.json: {e}"))
+        })?;
+        let mut full = match serde_json::to_value(&config) {
+            Ok(serde_json::Value::Object(m)) => m,
+            _ => return Err(crate::ModelError::Invalid("scheduler config".into())),
+        };
+        full.insert("_class_name".into(), "DDIMScheduler".into());
+        if let serde_json::Value::Object(given) = value {
+            for (k, v) in given {
+                full.insert(k.clone(), v.clone());
+            }
+        }
+        Ok(serde_json::Value::Object(full))
+    }
+
     pub fn check(&self) -> Result<()> {
         const F: &str = "scheduler/scheduler_config.json";
         if !matches!(self.beta_schedule.as_str(), "scaled_linear" | "linear") {
@@ -504,6 +547,33 @@ impl SchedulerConfig {
                 "num_train_timesteps",
                 self.num_train_timesteps,
                 ">= 2",
+            ));
+        }
+        if let Some(b) = &self.trained_betas {
+            if b.len() != self.num_train_timesteps || b.iter().any(|b| !(0.0..1.0).contains(b)) {
+                return Err(unsupported(
+                    F,
+                    "trained_betas",
+                    format!("{} values", b.len()),
+                    "null, or one beta in [0, 1) per training timestep",
+                ));
+            }
+        }
+        if self.thresholding {
+            return Err(unsupported(
+                F,
+                "thresholding",
+                true,
+                "false (dynamic thresholding is not implemented)",
+            ));
+        }
+        if self.clip_sample && !(self.clip_sample_range.is_finite() && self.clip_sample_range > 0.0)
+        {
+            return Err(unsupported(
+                F,
+                "clip_sample_range",
+                self.clip_sample_range,
+                "a finite number > 0",
             ));
         }
         Ok(())

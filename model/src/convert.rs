@@ -15,6 +15,7 @@ use candle_nn::VarBuilder;
 use serde_json::Value;
 
 use crate::clip::{ClipTextConfig, ClipTextEncoder};
+use crate::config::SchedulerConfig;
 use crate::embeddings::TaskSwitcher;
 use crate::error::{ModelError, Result};
 use crate::folder::{read_json, read_tensors, EMBEDDING_TENSOR};
@@ -181,6 +182,9 @@ pub fn init_from_sd2(
     sched["prediction_type"] = "v_prediction".into();
     sched["rescale_betas_zero_snr"] = true.into();
     sched["timestep_spacing"] = "trailing".into();
+    // The pipeline steps with DDIM whatever scheduler the source folder names.
+    sched["_class_name"] = "DDIMScheduler".into();
+    let sched = SchedulerConfig::completed_json(&sched)?;
     std::fs::create_dir_all(out.join("scheduler")).map_err(|e| io(out, e))?;
     write_json(&out.join("scheduler/scheduler_config.json"), &sched)?;
     let embedding_shape = embedding.dims().to_vec();

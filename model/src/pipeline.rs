@@ -431,6 +431,10 @@ impl DidSee {
             // v-prediction: x0 = sqrt(ab) z_t - sqrt(1-ab) v (= -v at t = T-1 with zero SNR).
             x0 = ((&z_t * a)? - (&v * b)?)?;
             let eps = ((&v * a)? + (&z_t * b)?)?;
+            // diffusers clips x0 after deriving eps from the unclipped one.
+            if let Some(r) = self.schedule.clip_x0 {
+                x0 = x0.clamp(-r, r)?;
+            }
             let (_, ab_prev) = self.schedule.previous(t, self.steps);
             z_t = ((&x0 * ab_prev.sqrt())? + (eps * (1.0 - ab_prev).sqrt())?)?;
         }

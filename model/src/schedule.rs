@@ -36,6 +36,8 @@ pub struct NoiseSchedule {
     pub steps_offset: usize,
     /// alpha_bar "before" the first step in DDIM (1 when `set_alpha_to_one`).
     pub final_alpha_cumprod: f64,
+    /// `clip_sample`: the predicted x0 is clamped to [-r, r] at every step.
+    pub clip_x0: Option<f64>,
 }
 
 /// A schedule whose last alpha_bar is exactly 0 (`rescale_betas_zero_snr`).
@@ -45,8 +47,9 @@ impl NoiseSchedule {
     pub fn from_config(c: &SchedulerConfig) -> Result<Self> {
         c.check()?;
         let n = c.num_train_timesteps;
-        let mut betas: Vec<f64> = match c.beta_schedule.as_str() {
-            "scaled_linear" => {
+        let mut betas: Vec<f64> = match (&c.trained_betas, c.beta_schedule.as_str()) {
+            (Some(b), _) => b.clone(),
+            (None, "scaled_linear") => {
                 let (a, b) = (c.beta_start.sqrt(), c.beta_end.sqrt());
                 (0..n)
                     .map(|i| {
@@ -55,7 +58,7 @@ impl NoiseSchedule {
                     })
                     .collect()
             }
-            _ => (0..n)
+            (None, _) => (0..n)
                 .map(|i| c.beta_start + (c.beta_end - c.beta_start) * i as f64 / (n - 1) as f64)
                 .collect(),
         };
@@ -77,6 +80,7 @@ impl NoiseSchedule {
             alphas_cumprod,
             spacing: Spacing::parse(&c.timestep_spacing)?,
             steps_offset: c.steps_offset,
+            clip_x0: c.clip_sample.then_some(c.clip_sample_range),
         })
     }
 
@@ -162,12 +166,117 @@ pub fn rescale_zero_terminal_snr(betas: &[f64]) -> Vec<f64> {
 mod tests {
     use super::*;
 
+    /// SD2's scheduler (the test vectors of model.md) with `rescale` and `spacing`.
     fn config(rescale: bool, spacing: &str) -> SchedulerConfig {
         serde_json::from_value(serde_json::json!({
+            "beta_schedule": "scaled_linear",
+            "beta_start": 0.00085,
+            "beta_end": 0.012,
+            "prediction_type": "v_prediction",
+            "clip_sample": false,
+            "set_alpha_to_one": false,
+            "steps_offset": 1,
             "rescale_betas_zero_snr": rescale,
             "timestep_spacing": spacing,
         }))
         .unwrap()
+    }
+
+    #[test]
+    fn absent_keys_mean_what_they_mean_to_diffusers_ddim() {
+        // DDIMScheduler's defaults (diffusers 0.43): linear betas 1e-4..0.02, epsilon,
+        // leading spacing, steps_offset 0, set_alpha_to_one and clip_sample true.
+        let c: SchedulerConfig =
+            serde_json::from_value(serde_json::json!({"prediction_type": "v_prediction"})).unwrap();
+        assert_eq!(
+            (c.beta_schedule.as_str(), c.beta_start, c.beta_end),
+            ("linear", 0.0001, 0.02)
+        );
+        assert_eq!(
+            (c.timestep_spacing.as_str(), c.steps_offset),
+            ("leading", 0)
+        );
+        assert!(c.set_alpha_to_one && c.clip_sample && !c.thresholding);
+        let s = NoiseSchedule::from_config(&c).unwrap();
+        assert_eq!(s.clip_x0, Some(1.0));
+        assert_eq!(s.final_alpha_cumprod, 1.0);
+        assert_eq!(s.timesteps(2).unwrap(), vec![500, 0]);
+        let e: SchedulerConfig = serde_json::from_value(serde_json::json!({})).unwrap();
+        let e = NoiseSchedule::from_config(&e).unwrap_err().to_string();
+        assert!(
+            e.contains("prediction_type") && e.contains("epsilon"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn settings_that_change_the_result_are_applied_or_refused_by_name() {
+        let with = |k: &str, v: serde_json::Value| {
+            let mut j = serde_json::to_value(config(false, "trailing")).unwrap();
+            j[k] = v;
+            let c: SchedulerConfig = serde_json::from_value(j).unwrap();
+            NoiseSchedule::from_config(&c)
+        };
+        let e = with("thresholding", true.into()).unwrap_err().to_string();
+        assert!(e.contains("thresholding"), "{e}");
+        let e = with("trained_betas", serde_json::json!([0.1, 0.2])).unwrap_err();
+        assert!(e.to_string().contains("trained_betas"), "{e}");
+        let betas: Vec<f64> = (0..1000).map(|i| 0.0001 + i as f64 * 1e-5).collect();
+        let t = with("trained_betas", serde_json::json!(betas)).unwrap();
+        let expect: f64 = betas[..10].iter().map(|b| 1.0 - b).product();
+        assert!((t.alphas_cumprod[9] - expect).abs() < 1e-12);
+        let r = with("clip_sample", true.into()).unwrap();
+        assert_eq!(r.clip_x0, Some(1.0));
+        let mut j = serde_json::to_value(config(true, "trailing")).unwrap();
+        j["clip_sample"] = true.into();
+        j["clip_sample_range"] = 2.5.into();
+        let c: SchedulerConfig = serde_json::from_value(j).unwrap();
+        assert_eq!(NoiseSchedule::from_config(&c).unwrap().clip_x0, Some(2.5));
+    }
+
+    #[test]
+    fn completed_json_spells_out_every_key_and_keeps_the_given_ones() {
+        let given = serde_json::json!({"prediction_type": "v_prediction", "skip_prk_steps": true});
+        let full = SchedulerConfig::completed_json(&given).unwrap();
+        for key in [
+            "_class_name",
+            "clip_sample",
+            "clip_sample_range",
+            "set_alpha_to_one",
+            "steps_offset",
+            "thresholding",
+            "sample_max_value",
+            "dynamic_thresholding_ratio",
+            "trained_betas",
+            "timestep_spacing",
+            "rescale_betas_zero_snr",
+        ] {
+            assert!(full.get(key).is_some(), "{key} missing in {full}");
+        }
+        assert_eq!(full["clip_sample"], true);
+        assert_eq!(full["skip_prk_steps"], true);
+        assert_eq!(full["prediction_type"], "v_prediction");
+    }
+
+    #[test]
+    fn the_project_s_scheduler_folders_are_complete() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        for f in [
+            "models/embedded/scheduler/scheduler_config.json",
+            "tests/fixtures/tiny-didsee/scheduler/scheduler_config.json",
+        ] {
+            let v: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(root.join(f)).unwrap()).unwrap();
+            let full = SchedulerConfig::completed_json(&v).unwrap();
+            for (k, _) in full.as_object().unwrap() {
+                assert!(v.get(k).is_some(), "{f}: {k} is absent");
+            }
+        }
+        let sd2: serde_json::Value = serde_json::from_str(crate::sd2::SCHEDULER_CONFIG).unwrap();
+        let full = SchedulerConfig::completed_json(&sd2).unwrap();
+        for (k, _) in full.as_object().unwrap() {
+            assert!(sd2.get(k).is_some(), "sd2::SCHEDULER_CONFIG: {k} is absent");
+        }
     }
 
     #[test]

@@ -32,10 +32,15 @@ pub const VAE_CONFIG: &str = r#"{
 }"#;
 
 /// DidSee's scheduler: zero terminal SNR, trailing, v-prediction.
+/// Every key is spelled out: an absent one means diffusers' default (`clip_sample: true`
+/// would clamp the latents).
 pub const SCHEDULER_CONFIG: &str = r#"{
+  "_class_name": "DDIMScheduler",
   "num_train_timesteps": 1000, "beta_schedule": "scaled_linear", "beta_start": 0.00085,
-  "beta_end": 0.012, "prediction_type": "v_prediction", "rescale_betas_zero_snr": true,
-  "timestep_spacing": "trailing"
+  "beta_end": 0.012, "trained_betas": null, "prediction_type": "v_prediction",
+  "rescale_betas_zero_snr": true, "timestep_spacing": "trailing", "steps_offset": 1,
+  "set_alpha_to_one": false, "clip_sample": false, "clip_sample_range": 1.0,
+  "thresholding": false, "dynamic_thresholding_ratio": 0.995, "sample_max_value": 1.0
 }"#;
 
 fn parse<T: serde::de::DeserializeOwned>(s: &str) -> Result<T> {

@@ -14,7 +14,7 @@ use candle_nn::{VarBuilder, VarMap};
 use serde_json::json;
 
 use crate::attention::SelfAttentionMode;
-use crate::config::{DidSeeConfig, UNetConfig, VaeConfig};
+use crate::config::{DidSeeConfig, SchedulerConfig, UNetConfig, VaeConfig};
 use crate::error::{ModelError, Result};
 use crate::folder::{ModelSource, EMBEDDING_TENSOR};
 use crate::unet::UNet;
@@ -121,7 +121,7 @@ pub fn init_folder(
     let unet_value: serde_json::Value = parse(unet_text)?;
     write(&out.join("unet/config.json"), &pretty(&unet_value)?)?;
     varmap.save(out.join("unet/diffusion_pytorch_model.safetensors"))?;
-    let sched: serde_json::Value = parse(SCHEDULER_CONFIG)?;
+    let sched = SchedulerConfig::completed_json(&parse::<serde_json::Value>(SCHEDULER_CONFIG)?)?;
     write(
         &out.join("scheduler/scheduler_config.json"),
         &pretty(&sched)?,

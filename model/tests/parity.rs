@@ -173,8 +173,9 @@ fn scheduler_matches_diffusers() {
         ("alphas_cumprod_rescaled", true),
     ] {
         let want: Vec<f64> = serde_json::from_value(j[key].clone()).unwrap();
-        let c =
-            serde_json::json!({"rescale_betas_zero_snr": rescale, "timestep_spacing": "trailing"});
+        // The fixture's scheduler config (SD2's), with the rescale switched.
+        let mut c = j["config"].clone();
+        c["rescale_betas_zero_snr"] = rescale.into();
         let s =
             didsee_model::schedule::NoiseSchedule::from_config(&serde_json::from_value(c).unwrap())
                 .unwrap();
@@ -188,7 +189,8 @@ fn scheduler_matches_diffusers() {
         assert!(err < 1e-6, "{key} {err}");
     }
     for spacing in ["trailing", "leading", "linspace"] {
-        let c = serde_json::json!({"rescale_betas_zero_snr": true, "timestep_spacing": spacing});
+        let mut c = j["config"].clone();
+        c["timestep_spacing"] = spacing.into();
         let s =
             didsee_model::schedule::NoiseSchedule::from_config(&serde_json::from_value(c).unwrap())
                 .unwrap();
@@ -545,4 +547,44 @@ fn multi_step_ddim_runs_and_differs_from_single_step() {
         .iter()
         .zip(&b[0].depth_m)
         .any(|(x, y)| (x - y).abs() > 1e-4));
+}
+
+/// A scheduler folder without `clip_sample` is what diffusers' `DDIMScheduler` makes of it:
+/// x0 clamped to [-1, 1] (the project's own folders say `clip_sample: false`).
+#[test]
+fn a_scheduler_without_clip_sample_clamps_x0_as_diffusers_does() {
+    let stock = DidSee::load(
+        &fixtures().join("tiny-didsee"),
+        &Device::Cpu,
+        &LoadOptions::default(),
+    )
+    .unwrap();
+    let dir = tiny_copy(|d| {
+        let p = d.join("scheduler/scheduler_config.json");
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        v.as_object_mut().unwrap().remove("clip_sample");
+        std::fs::write(&p, v.to_string()).unwrap();
+    });
+    let clipping = DidSee::load(&dir, &Device::Cpu, &LoadOptions::default()).unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    let z_rgb = Tensor::randn(0f32, 3.0, (1, 4, 8, 8), &Device::Cpu).unwrap();
+    let z_depth = Tensor::randn(0f32, 3.0, (1, 4, 8, 8), &Device::Cpu).unwrap();
+    let free = stock.denoise(&z_rgb, &z_depth).unwrap();
+    let clamped = clipping.denoise(&z_rgb, &z_depth).unwrap();
+    let largest = free
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(
+        largest > 1.0,
+        "the test needs x0 outside [-1, 1]: {largest}"
+    );
+    let e = max_abs_diff(&clamped, &free.clamp(-1f32, 1f32).unwrap());
+    assert!(e < 1e-6, "{e}");
 }

@@ -181,6 +181,16 @@ pub fn copy_model_folder(from: &Path, to: &Path, skip: &[&str]) -> Result<()> {
         let p = e.path();
         if p.is_dir() {
             copy_model_folder(&p, &to.join(&name), &[])?;
+        } else if name == "scheduler_config.json" {
+            // Written complete, so diffusers reads it as this project does.
+            let text = std::fs::read_to_string(&p).at(&p)?;
+            let value: serde_json::Value =
+                serde_json::from_str(&text).map_err(|e| LabError::malformed(&p, e.to_string()))?;
+            let full = didsee_model::config::SchedulerConfig::completed_json(&value)?;
+            let text = serde_json::to_string_pretty(&full)
+                .map_err(|e| LabError::malformed(&p, e.to_string()))?;
+            let dest = to.join(&name);
+            std::fs::write(&dest, text).map_err(|e| LabError::write(&dest, e))?;
         } else {
             std::fs::copy(&p, to.join(&name)).at(&p)?;
         }
