@@ -588,3 +588,38 @@ fn a_scheduler_without_clip_sample_clamps_x0_as_diffusers_does() {
     let e = max_abs_diff(&clamped, &free.clamp(-1f32, 1f32).unwrap());
     assert!(e < 1e-6, "{e}");
 }
+
+/// diffusers with no overrides (`tools/make_embedded_fixture.py`: the folder read by
+/// `from_pretrained`, x0 from `DDIMScheduler.step`) gives the embedded model's depth to within
+/// 1e-4 of the depth range: the folder's scheduler config says what this loader does.
+#[test]
+fn diffusers_reads_the_embedded_folder_as_this_loader_does() {
+    let r = reference("embedded_pipeline.safetensors");
+    let model = DidSee::load(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/embedded"),
+        &Device::Cpu,
+        &LoadOptions::default(),
+    )
+    .unwrap();
+    let (h, w) = r["depth_m"].dims2().unwrap();
+    let rgb: Vec<u8> = r["rgb"]
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+        .iter()
+        .map(|&v| v as u8)
+        .collect();
+    let depth: Vec<f32> = r["depth_m"].flatten_all().unwrap().to_vec1().unwrap();
+    let range: Vec<f32> = r["range_m"].to_vec1().unwrap();
+    let input = FrameInput {
+        range_m: [range[0], range[1]],
+        ..frame(w, h, &rgb, &depth)
+    };
+    let (out, _) = model.predict(&[input], false).unwrap();
+    let pred = Tensor::from_vec(out[0].depth_m.clone(), (h, w), &Device::Cpu).unwrap();
+    let e = max_abs_diff(&pred, &r["pred_depth_m"]);
+    let span = range[1] - range[0];
+    eprintln!("embedded model {w}x{h}: max abs depth difference to diffusers {e:e} m");
+    assert!(e <= 1e-4 * span, "{e} m > 1e-4 x {span} m");
+}
