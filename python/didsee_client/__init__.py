@@ -2,6 +2,7 @@
 
 from .client import Client, Completed
 from .errors import (
+    AnswerReleased,
     BackendError,
     Busy,
     OverMemoryBudget,
@@ -16,6 +17,7 @@ from .errors import (
     InvalidIntrinsics,
     PayloadSizeMismatch,
     RequestRejected,
+    TooManyAnswersHeld,
     UnknownKind,
     VersionMismatch,
 )
@@ -25,6 +27,8 @@ __all__ = [
     "Client",
     "Completed",
     "DidseeError",
+    "AnswerReleased",
+    "TooManyAnswersHeld",
     "DaemonUnavailable",
     "DaemonTimeout",
     "RequestRejected",

@@ -1,8 +1,11 @@
 """Client of the didsee daemon on the official iceoryx2 Python bindings.
 
-The frame is written straight into the loaned shared-memory request; the answer is a numpy view
-on the response in shared memory, valid until the `Completed` is released (or garbage
-collected). Pass `copy=True` to keep arrays beyond that.
+The frame is written straight into the loaned shared-memory request; the answer's arrays are
+numpy views on the response in shared memory. The memory goes back to the daemon once the
+`Completed` is released (or garbage collected) AND no array taken from it is left: an array
+kept past `release()` keeps its own answer's memory borrowed, so it never shows another
+answer's data. A client can hold only a few answers at once; pass `copy=True` (or `np.copy`
+what you keep) to hold results for longer.
 """
 
 from __future__ import annotations
@@ -12,22 +15,43 @@ import json
 import os
 import random
 import time
-from dataclasses import dataclass, field
 
 import iceoryx2 as iox2
 import numpy as np
 
 from . import protocol as p
-from .errors import DaemonTimeout, DaemonUnavailable, rejection
+from .errors import AnswerReleased, DaemonTimeout, DaemonUnavailable, TooManyAnswersHeld, rejection
 
 _U8_SLICE = iox2.Slice[ctypes.c_uint8]
 
 
-def _view(address: int, nbytes: int) -> np.ndarray:
-    """A writable uint8 numpy view of `nbytes` at `address` (shared memory)."""
+def _view(address: int, nbytes: int, lease=None) -> np.ndarray:
+    """A writable uint8 numpy view of `nbytes` at `address` (shared memory). With `lease`,
+    every array derived from the view keeps the lease alive (numpy's base chain)."""
     if nbytes == 0:
         return np.zeros(0, dtype=np.uint8)
-    return np.frombuffer((ctypes.c_uint8 * nbytes).from_address(address), dtype=np.uint8)
+    raw = (ctypes.c_uint8 * nbytes).from_address(address)
+    raw._didsee_lease = lease
+    return np.frombuffer(raw, dtype=np.uint8)
+
+
+class _Lease:
+    """One answer's shared memory. Handed back to the daemon when the last holder (the
+    `Completed`, or any array taken from it) is gone."""
+
+    def __init__(self, response, counter: list):
+        self._response = response
+        self._counter = counter
+        counter[0] += 1
+
+    def __del__(self):
+        response, self._response = self._response, None
+        if response is not None:
+            self._counter[0] -= 1
+            try:
+                response.delete()
+            except Exception:  # the port may be gone already (interpreter exit)
+                pass
 
 
 def _intrinsics(K) -> tuple[float, float, float, float]:
@@ -52,35 +76,58 @@ def _interruptible_wait(listener, seconds: float) -> None:
             raise
 
 
-@dataclass
 class Completed:
-    """The daemon's answer. Arrays are views on shared memory unless `copy=True` was passed."""
+    """The daemon's answer. Arrays are views on shared memory unless `copy=True` was passed.
 
-    depth: np.ndarray
-    """H x W float32 metres, NaN where nothing could be filled."""
-    class_map: np.ndarray | None
-    """H x W uint8 (0 background, 1 diffuse, 2 transparent, 3 specular), if asked and predicted."""
-    points: np.ndarray | None
-    """N x 3 float32 metres (N = H*W, row-major; x right, y down, z forward), NaN where no depth."""
-    source_map: np.ndarray | None
-    """H x W uint8: 0 the sensor's depth kept, 1 the model's (aligned), 2 a classical fill."""
-    timings_us: dict
-    """Daemon stage timings plus the client's round trip, in microseconds."""
-    request_id: int
-    depth_range_m: tuple[float, float] | None
-    _response: object = field(default=None, repr=False)
+    depth: H x W float32 metres, NaN where nothing could be filled.
+    class_map: H x W uint8 (0 background, 1 diffuse, 2 transparent, 3 specular), if asked.
+    points: N x 3 float32 metres (N = H*W, row-major; x right, y down, z forward), NaN where
+        no depth.
+    source_map: H x W uint8: 0 the sensor's depth kept, 1 the model's (aligned), 2 a
+        classical fill.
+    timings_us: daemon stage timings plus the client's round trip, in microseconds.
+    depth_range_m: the (min, max) metres the model normalised the depth into.
+    """
+
+    _ARRAYS = ("depth", "class_map", "points", "source_map")
+
+    def __init__(self, arrays: dict, timings_us: dict, request_id: int, depth_range_m, lease):
+        self._arrays = arrays
+        self._lease = lease
+        self.timings_us = timings_us
+        self.request_id = request_id
+        self.depth_range_m = depth_range_m
+
+    def __getattr__(self, name):
+        if name in Completed._ARRAYS:
+            arrays = self.__dict__.get("_arrays")
+            if arrays is None:
+                raise AnswerReleased(
+                    f"Completed.{name}: this answer was released; keep a copy "
+                    f"(np.copy(done.{name}) before release(), or complete(..., copy=True))"
+                )
+            return arrays[name]
+        raise AttributeError(name)
+
+    def _copy_arrays(self) -> None:
+        self._arrays = {k: None if a is None else a.copy() for k, a in self._arrays.items()}
+        self._lease = None
 
     def release(self) -> None:
-        """Returns the shared-memory answer to the daemon; views must not be used after."""
-        if self._response is not None:
-            self._response.delete()
-            self._response = None
+        """Gives the answer back. `done.depth` etc. raise `AnswerReleased` after this; an
+        array taken before keeps its own answer's memory borrowed until it is dropped."""
+        self._arrays = None
+        self._lease = None
 
     def __enter__(self) -> "Completed":
         return self
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+    def __repr__(self) -> str:
+        state = "released" if self._arrays is None else "held"
+        return f"Completed(request_id={self.request_id}, {state}, timings_us={self.timings_us})"
 
 
 class Client:
@@ -100,6 +147,8 @@ class Client:
         self.spin = float(spin)
         self._next_id = random.getrandbits(62) | 1
         self._conn = None
+        # Answers of this client whose shared memory is still borrowed.
+        self._held = [0]
         iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
         self._connect()
 
@@ -235,10 +284,18 @@ class Client:
                 )
             _interruptible_wait(listener, min(left, 0.2))
 
-    @staticmethod
-    def _receive(pending, request_id: int):
+    def _receive(self, pending, request_id: int):
         while True:
-            response = pending.receive()
+            try:
+                response = pending.receive()
+            except iox2.ReceiveError as e:
+                if "ExceedsMaxBorrows" not in repr(e):
+                    raise
+                raise TooManyAnswersHeld(
+                    f"{self._held[0]} answers of this client still hold shared memory, the most "
+                    "iceoryx2 lends one client: release() each Completed (or use `with`), drop "
+                    "or np.copy() the arrays you keep, or pass copy=True"
+                ) from None
             if response is None:
                 return None
             if response.user_header().contents.request_id == request_id:
@@ -359,40 +416,35 @@ class Client:
         else:
             class_offset, points_offset, total = p.response_layout(w, ht, has_class, has_points)
             source_offset = None
-        buf = _view(response.payload_ptr, total)
-        depth = buf[: w * ht * 4].view(np.float32).reshape(ht, w)
-        class_map = None if class_offset is None else buf[class_offset : class_offset + w * ht].reshape(ht, w)
-        points = (
-            None
-            if points_offset is None
-            else buf[points_offset : points_offset + w * ht * 12].view(np.float32).reshape(w * ht, 3)
-        )
-        source_map = (
-            None if source_offset is None else buf[source_offset : source_offset + w * ht].reshape(ht, w)
-        )
         t = h.timings
-        result = Completed(
-            depth=depth,
-            class_map=class_map,
-            points=points,
-            source_map=source_map,
-            timings_us=dict(
-                queue_wait=t.queue_wait_us,
-                preprocess=t.preprocess_us,
-                model=t.model_us,
-                postprocess=t.postprocess_us,
-                round_trip=round_trip_us,
-            ),
-            request_id=h.request_id,
-            depth_range_m=(h.range_min_m, h.range_max_m) if h.range_max_m > h.range_min_m else None,
-            _response=response,
+        timings = dict(
+            queue_wait=t.queue_wait_us,
+            preprocess=t.preprocess_us,
+            model=t.model_us,
+            postprocess=t.postprocess_us,
+            round_trip=round_trip_us,
         )
+        request_id = h.request_id
+        depth_range = (h.range_min_m, h.range_max_m) if h.range_max_m > h.range_min_m else None
+        lease = _Lease(response, self._held)
+        buf = _view(response.payload_ptr, total, lease)
+        arrays = dict(
+            depth=buf[: w * ht * 4].view(np.float32).reshape(ht, w),
+            class_map=None
+            if class_offset is None
+            else buf[class_offset : class_offset + w * ht].reshape(ht, w),
+            points=None
+            if points_offset is None
+            else buf[points_offset : points_offset + w * ht * 12].view(np.float32).reshape(w * ht, 3),
+            source_map=None
+            if source_offset is None
+            else buf[source_offset : source_offset + w * ht].reshape(ht, w),
+        )
+        del buf
+        result = Completed(arrays, timings, request_id, depth_range, lease)
+        del lease
         if copy:
-            result.depth = depth.copy()
-            result.class_map = None if class_map is None else class_map.copy()
-            result.points = None if points is None else points.copy()
-            result.source_map = None if source_map is None else source_map.copy()
-            result.release()
+            result._copy_arrays()
         return result
 
     def status(self) -> dict:

@@ -15,6 +15,14 @@ class DaemonTimeout(DidseeError):
     """The daemon did not answer within the timeout."""
 
 
+class AnswerReleased(DidseeError):
+    """An array of a `Completed` was asked for after `release()`."""
+
+
+class TooManyAnswersHeld(DidseeError):
+    """The client holds as many answers in shared memory as iceoryx2 lends it; release some."""
+
+
 class RequestRejected(DidseeError):
     """The daemon answered with an error status; `status` and `message` say why."""
 

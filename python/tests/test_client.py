@@ -174,3 +174,36 @@ def test_an_interrupted_wait_is_retried_other_wait_errors_are_not():
     broken = Listener(iox2.ListenerWaitError("InternalFailure"))
     with pytest.raises(iox2.ListenerWaitError):
         _interruptible_wait(broken, 0.01)
+
+
+def test_a_released_answer_never_shows_another_answers_data(daemon):
+    rgb, depth_mm, _ = frame()
+    with dc.Client(daemon.service) as c:
+        a = c.complete(rgb, np.full_like(depth_mm, 800), depth_scale=0.001)
+        kept = a.depth
+        a.release()
+        with pytest.raises(dc.AnswerReleased, match="released"):
+            a.depth
+        b = c.complete(rgb, np.full_like(depth_mm, 1400), depth_scale=0.001)
+        # The kept array still holds its own answer, not the next one.
+        assert np.all(kept == np.float32(800) * np.float32(0.001))
+        assert np.all(b.depth == np.float32(1400) * np.float32(0.001))
+        b.release()
+        del kept
+        # Answers nobody keeps go back at once: a long loop never runs out.
+        for _ in range(40):
+            with c.complete(rgb, depth_mm, depth_scale=0.001) as r:
+                assert r.depth.shape == depth_mm.shape
+
+
+def test_holding_too_many_answers_is_the_clients_own_error(daemon):
+    rgb, depth_mm, _ = frame()
+    with dc.Client(daemon.service, timeout=10) as c:
+        held = []
+        with pytest.raises(dc.TooManyAnswersHeld, match="release"):
+            for _ in range(64):
+                held.append(c.complete(rgb, depth_mm, depth_scale=0.001))
+        assert len(held) >= 1
+        held.clear()
+        r = c.complete(rgb, depth_mm, depth_scale=0.001, copy=True)
+        assert r.depth.shape == depth_mm.shape
