@@ -463,6 +463,17 @@ impl Pending<'_> {
 }
 
 /// An answer in shared memory, read in place; the daemon's segment is released on drop.
+///
+/// A view borrows the answer, so it cannot be read after the answer is dropped (and its
+/// memory handed back for the next answer):
+///
+/// ```compile_fail
+/// fn first_depth(answer: didsee_client::Answer) -> f32 {
+///     let view = answer.view().unwrap();
+///     drop(answer); // error[E0505]: cannot move out of `answer` because it is borrowed
+///     view.depth_m[0]
+/// }
+/// ```
 pub struct Answer {
     response: ResponseSample,
     round_trip: Duration,
