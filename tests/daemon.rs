@@ -490,3 +490,41 @@ echo "sized exit $?""#,
     );
     assert!(stdout.contains("sized exit 0"), "{stdout}\n{stderr}");
 }
+
+/// README.md's Rust block is `examples/readme.rs` (after its `use` and service lines), and it
+/// runs against a daemon.
+#[test]
+fn the_readme_rust_block_is_the_readme_example_and_runs() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
+    let block = readme
+        .split("```rust\n")
+        .nth(1)
+        .and_then(|rest| rest.split("```\n").next())
+        .expect("a rust block in README.md");
+    let example = std::fs::read_to_string(root.join("examples/readme.rs")).unwrap();
+    let region = example
+        .split("    // README begins\n")
+        .nth(1)
+        .and_then(|rest| rest.split("    // README ends").next())
+        .expect("README markers in examples/readme.rs");
+    let region: String = region
+        .lines()
+        .map(|l| format!("{}\n", l.strip_prefix("    ").unwrap_or(l)))
+        .collect();
+    let expected =
+        format!("use didsee_client::{{Client, Frame}};\nlet service = \"didsee/depth\";\n{region}");
+    assert_eq!(
+        block, expected,
+        "README.md's rust block and examples/readme.rs differ"
+    );
+
+    let service = unique_service("readme");
+    let _daemon = start_daemon(&service, &[]);
+    let bin = didsee_bin().parent().unwrap().join("examples/readme");
+    let mut cmd = Command::new(&bin);
+    cmd.arg(&service);
+    let out = run_ok(cmd);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("centre depth 0.8 m"), "{text}");
+}
