@@ -135,7 +135,15 @@ pub fn in_process(
         device: device.map(str::to_string),
         ..Default::default()
     };
-    let backend = build(&spec).map_err(|e| LabError::Options(format!("--backend {name}: {e}")))?;
+    let backend = build(&spec).map_err(|e| {
+        // The registry's own messages already name the flag.
+        let e = e.to_string();
+        LabError::Options(if e.starts_with("--backend") {
+            e
+        } else {
+            format!("--backend {name}: {e}")
+        })
+    })?;
     Ok(Box::new(InProcess {
         name: name.to_string(),
         backend,
@@ -176,3 +184,18 @@ pub fn daemon(
 
 /// The baseline row: the raw input depth itself, holes and all.
 pub const RAW_INPUT: &str = "raw input depth";
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_unknown_backend_is_named_once() {
+        let e = in_process("magic", None, None)
+            .err()
+            .expect("refused")
+            .to_string();
+        assert_eq!(e.matches("--backend magic").count(), 1, "{e}");
+        assert!(e.contains("allowed"), "{e}");
+    }
+}
