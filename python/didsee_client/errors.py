@@ -57,5 +57,9 @@ OverMemoryBudget = REJECTIONS[12]
 
 
 def rejection(status: int, message: str) -> RequestRejected:
+    """The exception of `status`. Its text is the daemon's message alone: a traceback already
+    shows the class name (`InvalidIntrinsics: fx: 0 must be ...`)."""
     cls = REJECTIONS.get(status, RequestRejected)
-    return cls(f"{STATUS_NAMES.get(status, status)}: {message}", status)
+    if cls is RequestRejected:
+        message = f"status {status}: {message}"
+    return cls(message, status)

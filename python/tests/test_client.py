@@ -79,8 +79,10 @@ def test_error_statuses_become_exceptions_and_daemon_keeps_serving(daemon):
         with pytest.raises(dc.InvalidDimensions, match="width: 5000"):
             c.complete(np.zeros((1, 5000, 3), np.uint8), np.zeros((1, 5000), np.float32))
         rgb, depth_mm, _ = frame()
-        with pytest.raises(dc.InvalidIntrinsics, match="fx: NaN"):
+        with pytest.raises(dc.InvalidIntrinsics, match="fx: NaN") as e:
             c.complete(rgb, depth_mm, depth_scale=0.001, K=(float("nan"), 1, 1, 1))
+        # A traceback shows "InvalidIntrinsics: fx: NaN ...", the class name once.
+        assert str(e.value).startswith("fx: NaN") and e.value.status == 6
         with pytest.raises(dc.InvalidDepthScale):
             c.complete(rgb, depth_mm, depth_scale=5.0)
         with pytest.raises(dc.InvalidDepthRange):
