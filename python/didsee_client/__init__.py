@@ -21,11 +21,14 @@ from .errors import (
     UnknownKind,
     VersionMismatch,
 )
+from .stream import CompletedSubscriber, FramePublisher
 from .helpers import depth_to_mm_u16, depth_to_point_cloud, intrinsics_from_camera_info
 
 __all__ = [
     "Client",
     "Completed",
+    "FramePublisher",
+    "CompletedSubscriber",
     "DidseeError",
     "AnswerReleased",
     "TooManyAnswersHeld",

@@ -76,6 +76,90 @@ def _interruptible_wait(listener, seconds: float) -> None:
             raise
 
 
+def _frame_request(
+    rgb,
+    depth,
+    *,
+    depth_scale=None,
+    K=None,
+    depth_range=None,
+    bgr=False,
+    want_semantic=False,
+    want_points=False,
+    want_source=False,
+    model_only=False,
+):
+    """Checks one frame (ValueError naming the argument) and returns (fill the header, write
+    the payload, payload length) for a request or a streamed frame."""
+    rgb = np.asarray(rgb)
+    depth = np.asarray(depth)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"rgb: {rgb.dtype} array of shape {rgb.shape}; expected H x W x 3 uint8")
+    height, width = rgb.shape[:2]
+    if depth.shape != (height, width):
+        raise ValueError(
+            f"depth: shape {depth.shape}, but rgb is {height} x {width}; depth must be aligned to colour"
+        )
+    if depth.dtype == np.uint16:
+        if depth_scale is None:
+            raise ValueError(
+                "depth_scale: required for uint16 depth, in metres per unit "
+                "(0.001 for millimetres / RealSense D400, 0.00025 for L515)"
+            )
+        encoding, scale = p.DEPTH_U16_SCALED, float(depth_scale)
+    elif depth.dtype == np.float32:
+        if depth_scale is not None:
+            raise ValueError(
+                "depth_scale: float32 depth is already metres; pass depth_scale only with uint16 depth"
+            )
+        encoding, scale = p.DEPTH_F32_METRES, 0.0
+    else:
+        raise ValueError(
+            f"depth: dtype {depth.dtype}; expected uint16 (with depth_scale) or float32 metres"
+        )
+    intrinsics = _intrinsics(K) if K is not None else None
+    if want_points and intrinsics is None:
+        raise ValueError("K: required when want_points=True")
+    preset, lo, hi = 0, 0.0, 0.0
+    if isinstance(depth_range, str):
+        if depth_range.lower() not in p.RANGE_PRESETS or depth_range.lower() == "explicit":
+            names = ", ".join(k for k in p.RANGE_PRESETS if k != "explicit")
+            raise ValueError(f"depth_range: '{depth_range}' is not one of {names}, or (min_m, max_m)")
+        preset = p.RANGE_PRESETS[depth_range.lower()]
+    elif depth_range is not None:
+        lo, hi = (float(v) for v in depth_range)
+        preset = p.RANGE_PRESETS["explicit"]
+
+    depth_offset, depth_len, total = p.request_layout(width, height, encoding)
+
+    def fill(h):
+        h.kind = p.KIND_COMPLETE
+        h.width, h.height = width, height
+        h.color_encoding = p.COLOR_BGR8 if bgr else p.COLOR_RGB8
+        h.depth_encoding = encoding
+        h.depth_scale_m_per_unit = scale
+        h.range_preset, h.range_min_m, h.range_max_m = preset, lo, hi
+        if intrinsics is not None:
+            h.fx, h.fy, h.cx, h.cy = intrinsics
+            h.flags |= p.FLAG_HAS_INTRINSICS
+        if want_semantic:
+            h.flags |= p.FLAG_WANT_SEMANTIC
+        if want_points:
+            h.flags |= p.FLAG_WANT_POINTS
+        if want_source:
+            h.flags |= p.FLAG_WANT_SOURCE
+        if model_only:
+            h.flags |= p.FLAG_MODEL_ONLY
+
+    def write(buf: np.ndarray):
+        np.copyto(buf[: width * height * 3].reshape(height, width, 3), rgb)
+        buf[width * height * 3 : depth_offset] = 0
+        dst = buf[depth_offset : depth_offset + depth_len].view(depth.dtype).reshape(height, width)
+        np.copyto(dst, depth)
+
+    return fill, write, total
+
+
 class Completed:
     """The daemon's answer. Arrays are views on shared memory unless `copy=True` was passed.
 
@@ -87,16 +171,20 @@ class Completed:
         classical fill.
     timings_us: daemon stage timings plus the client's round trip, in microseconds.
     depth_range_m: the (min, max) metres the model normalised the depth into.
+    frame_seq: the camera frame counter, echoed (streaming mode).
     """
 
     _ARRAYS = ("depth", "class_map", "points", "source_map")
 
-    def __init__(self, arrays: dict, timings_us: dict, request_id: int, depth_range_m, lease):
+    def __init__(
+        self, arrays: dict, timings_us: dict, request_id: int, depth_range_m, lease, frame_seq=0
+    ):
         self._arrays = arrays
         self._lease = lease
         self.timings_us = timings_us
         self.request_id = request_id
         self.depth_range_m = depth_range_m
+        self.frame_seq = frame_seq
 
     def __getattr__(self, name):
         if name in Completed._ARRAYS:
@@ -128,6 +216,56 @@ class Completed:
     def __repr__(self) -> str:
         state = "released" if self._arrays is None else "held"
         return f"Completed(request_id={self.request_id}, {state}, timings_us={self.timings_us})"
+
+
+def _completed(response, round_trip_us: float, copy: bool, held: list) -> Completed:
+    """A `Completed` on `response` (an iceoryx2 response or subscriber sample), or the
+    exception of its error status. `held` counts the answers still borrowed."""
+    h = response.user_header().contents
+    if h.status != 0:
+        message = h.error_message.decode("utf-8", "replace")
+        response.delete()
+        raise rejection(h.status, message)
+    w, ht = h.width, h.height
+    has_class = bool(h.sections & p.SECTION_CLASS_MAP)
+    has_points = bool(h.sections & p.SECTION_POINTS)
+    if h.sections & p.SECTION_SOURCE_MAP:
+        class_offset, points_offset, source_offset, total = p.response_layout(
+            w, ht, has_class, has_points, source=True
+        )
+    else:
+        class_offset, points_offset, total = p.response_layout(w, ht, has_class, has_points)
+        source_offset = None
+    t = h.timings
+    timings = dict(
+        queue_wait=t.queue_wait_us,
+        preprocess=t.preprocess_us,
+        model=t.model_us,
+        postprocess=t.postprocess_us,
+        round_trip=round_trip_us,
+    )
+    request_id, frame_seq = h.request_id, h.frame_seq
+    depth_range = (h.range_min_m, h.range_max_m) if h.range_max_m > h.range_min_m else None
+    lease = _Lease(response, held)
+    buf = _view(response.payload_ptr, total, lease)
+    arrays = dict(
+        depth=buf[: w * ht * 4].view(np.float32).reshape(ht, w),
+        class_map=None
+        if class_offset is None
+        else buf[class_offset : class_offset + w * ht].reshape(ht, w),
+        points=None
+        if points_offset is None
+        else buf[points_offset : points_offset + w * ht * 12].view(np.float32).reshape(w * ht, 3),
+        source_map=None
+        if source_offset is None
+        else buf[source_offset : source_offset + w * ht].reshape(ht, w),
+    )
+    del buf
+    result = Completed(arrays, timings, request_id, depth_range, lease, frame_seq)
+    del lease
+    if copy:
+        result._copy_arrays()
+    return result
 
 
 class Client:
@@ -329,123 +467,22 @@ class Client:
         model_only: the network's own depth everywhere instead of the default fusion, which
             keeps the sensor's depth where it is valid on an opaque surface.
         """
-        rgb = np.asarray(rgb)
-        depth = np.asarray(depth)
-        if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
-            raise ValueError(f"rgb: {rgb.dtype} array of shape {rgb.shape}; expected H x W x 3 uint8")
-        height, width = rgb.shape[:2]
-        if depth.shape != (height, width):
-            raise ValueError(
-                f"depth: shape {depth.shape}, but rgb is {height} x {width}; depth must be aligned to colour"
-            )
-        if depth.dtype == np.uint16:
-            if depth_scale is None:
-                raise ValueError(
-                    "depth_scale: required for uint16 depth, in metres per unit "
-                    "(0.001 for millimetres / RealSense D400, 0.00025 for L515)"
-                )
-            encoding, scale = p.DEPTH_U16_SCALED, float(depth_scale)
-        elif depth.dtype == np.float32:
-            if depth_scale is not None:
-                raise ValueError(
-                    "depth_scale: float32 depth is already metres; pass depth_scale only with uint16 depth"
-                )
-            encoding, scale = p.DEPTH_F32_METRES, 0.0
-        else:
-            raise ValueError(
-                f"depth: dtype {depth.dtype}; expected uint16 (with depth_scale) or float32 metres"
-            )
-        intrinsics = _intrinsics(K) if K is not None else None
-        if want_points and intrinsics is None:
-            raise ValueError("K: required when want_points=True")
-        preset, lo, hi = 0, 0.0, 0.0
-        if isinstance(depth_range, str):
-            if depth_range.lower() not in p.RANGE_PRESETS or depth_range.lower() == "explicit":
-                names = ", ".join(k for k in p.RANGE_PRESETS if k != "explicit")
-                raise ValueError(f"depth_range: '{depth_range}' is not one of {names}, or (min_m, max_m)")
-            preset = p.RANGE_PRESETS[depth_range.lower()]
-        elif depth_range is not None:
-            lo, hi = (float(v) for v in depth_range)
-            preset = p.RANGE_PRESETS["explicit"]
-
-        depth_offset, depth_len, total = p.request_layout(width, height, encoding)
-
-        def fill(h):
-            h.kind = p.KIND_COMPLETE
-            h.width, h.height = width, height
-            h.color_encoding = p.COLOR_BGR8 if bgr else p.COLOR_RGB8
-            h.depth_encoding = encoding
-            h.depth_scale_m_per_unit = scale
-            h.range_preset, h.range_min_m, h.range_max_m = preset, lo, hi
-            if intrinsics is not None:
-                h.fx, h.fy, h.cx, h.cy = intrinsics
-                h.flags |= p.FLAG_HAS_INTRINSICS
-            if want_semantic:
-                h.flags |= p.FLAG_WANT_SEMANTIC
-            if want_points:
-                h.flags |= p.FLAG_WANT_POINTS
-            if want_source:
-                h.flags |= p.FLAG_WANT_SOURCE
-            if model_only:
-                h.flags |= p.FLAG_MODEL_ONLY
-
-        def write(buf: np.ndarray):
-            np.copyto(buf[: width * height * 3].reshape(height, width, 3), rgb)
-            buf[width * height * 3 : depth_offset] = 0
-            dst = buf[depth_offset : depth_offset + depth_len].view(depth.dtype).reshape(height, width)
-            np.copyto(dst, depth)
-
+        fill, write, total = _frame_request(
+            rgb,
+            depth,
+            depth_scale=depth_scale,
+            K=K,
+            depth_range=depth_range,
+            bgr=bgr,
+            want_semantic=want_semantic,
+            want_points=want_points,
+            want_source=want_source,
+            model_only=model_only,
+        )
         pending, request_id, t0 = self._send(fill, total, write)
         response = self._wait(pending, request_id, t0)
         round_trip_us = (time.perf_counter() - t0) * 1e6
-        return self._completed(response, round_trip_us, copy)
-
-    def _completed(self, response, round_trip_us: float, copy: bool) -> Completed:
-        h = response.user_header().contents
-        if h.status != 0:
-            message = h.error_message.decode("utf-8", "replace")
-            response.delete()
-            raise rejection(h.status, message)
-        w, ht = h.width, h.height
-        has_class = bool(h.sections & p.SECTION_CLASS_MAP)
-        has_points = bool(h.sections & p.SECTION_POINTS)
-        if h.sections & p.SECTION_SOURCE_MAP:
-            class_offset, points_offset, source_offset, total = p.response_layout(
-                w, ht, has_class, has_points, source=True
-            )
-        else:
-            class_offset, points_offset, total = p.response_layout(w, ht, has_class, has_points)
-            source_offset = None
-        t = h.timings
-        timings = dict(
-            queue_wait=t.queue_wait_us,
-            preprocess=t.preprocess_us,
-            model=t.model_us,
-            postprocess=t.postprocess_us,
-            round_trip=round_trip_us,
-        )
-        request_id = h.request_id
-        depth_range = (h.range_min_m, h.range_max_m) if h.range_max_m > h.range_min_m else None
-        lease = _Lease(response, self._held)
-        buf = _view(response.payload_ptr, total, lease)
-        arrays = dict(
-            depth=buf[: w * ht * 4].view(np.float32).reshape(ht, w),
-            class_map=None
-            if class_offset is None
-            else buf[class_offset : class_offset + w * ht].reshape(ht, w),
-            points=None
-            if points_offset is None
-            else buf[points_offset : points_offset + w * ht * 12].view(np.float32).reshape(w * ht, 3),
-            source_map=None
-            if source_offset is None
-            else buf[source_offset : source_offset + w * ht].reshape(ht, w),
-        )
-        del buf
-        result = Completed(arrays, timings, request_id, depth_range, lease)
-        del lease
-        if copy:
-            result._copy_arrays()
-        return result
+        return _completed(response, round_trip_us, copy, self._held)
 
     def status(self) -> dict:
         """The daemon's state (backend, clients, counters) as a dict."""
