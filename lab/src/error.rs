@@ -39,8 +39,15 @@ pub enum LabError {
     },
     #[error(transparent)]
     Model(#[from] didsee_model::ModelError),
+    /// Not the error's `source`: the message already includes it (a chain would repeat it).
     #[error("tensor: {0}")]
-    Tensor(#[from] candle_core::Error),
+    Tensor(candle_core::Error),
+}
+
+impl From<candle_core::Error> for LabError {
+    fn from(e: candle_core::Error) -> Self {
+        Self::Tensor(e)
+    }
 }
 
 impl LabError {

@@ -14,13 +14,20 @@ pub enum ModelError {
     },
     #[error("{0}")]
     Invalid(String),
+    /// Not the error's `source`: the message already includes it (a chain would repeat it).
     #[error("candle: {0}")]
-    Candle(#[from] candle_core::Error),
+    Candle(candle_core::Error),
     #[error("interrupted: the prediction was stopped before it finished")]
     Interrupted,
 }
 
 pub type Result<T> = std::result::Result<T, ModelError>;
+
+impl From<candle_core::Error> for ModelError {
+    fn from(e: candle_core::Error) -> Self {
+        Self::Candle(e)
+    }
+}
 
 pub(crate) fn unsupported(
     file: &str,

@@ -98,7 +98,7 @@ pub enum DaemonError {
     SharedMemory(String),
     #[error("iceoryx2 {what}: {detail}")]
     Iceoryx { what: &'static str, detail: String },
-    #[error("{0}")]
+    #[error(transparent)]
     Transport(#[from] didsee_proto::transport::TransportError),
     #[error("could not start the signal watcher thread: {0}")]
     Thread(std::io::Error),
