@@ -528,3 +528,78 @@ fn the_readme_rust_block_is_the_readme_example_and_runs() {
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("centre depth 0.8 m"), "{text}");
 }
+
+/// A camera that came first and created the stream's services with iceoryx2's defaults (not
+/// the settings of docs/protocol.md): the daemon still starts and completes its frames.
+#[test]
+fn a_publisher_started_before_the_daemon_with_other_settings() {
+    use didsee_client::proto::RequestHeader;
+    use iceoryx2::prelude::*;
+
+    let service = unique_service("stream-first");
+    let topic = format!("{service}/cam");
+    let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
+    let ready = node
+        .service_builder(&ServiceName::new(&format!("{topic}/ready")).unwrap())
+        .event()
+        .create()
+        .unwrap();
+    let frames = node
+        .service_builder(&ServiceName::new(&topic).unwrap())
+        .publish_subscribe::<[u8]>()
+        .user_header::<RequestHeader>()
+        .create()
+        .unwrap();
+    let _daemon = start_daemon(&service, &["--stream", &topic]);
+    let subscriber = didsee_client::CompletedSubscriber::new(&topic).unwrap();
+    let mut camera = didsee_client::FramePublisher::new(&topic).unwrap();
+    let (rgb, depth) = (vec![90u8; 16 * 8 * 3], vec![700u16; 16 * 8]);
+    camera
+        .publish(&didsee_client::Frame::realsense(16, 8, &rgb, &depth, 0.001))
+        .unwrap();
+    let done = subscriber
+        .next_newest(Duration::from_secs(10))
+        .unwrap()
+        .expect("a completed frame");
+    let done = done.to_completed().unwrap();
+    assert_eq!(done.depth_m[0], 700.0 * 0.001);
+    drop((ready, frames));
+}
+
+/// A stream service the daemon cannot use at all (another header type): the daemon exits with
+/// one message that names the setting and the document with the right ones.
+#[test]
+fn an_unusable_stream_service_is_one_message_naming_the_setting() {
+    use iceoryx2::prelude::*;
+
+    let service = unique_service("stream-unusable");
+    let topic = format!("{service}/cam");
+    let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
+    let _frames = node
+        .service_builder(&ServiceName::new(&topic).unwrap())
+        .publish_subscribe::<[u8]>()
+        .user_header::<u64>()
+        .create()
+        .unwrap();
+    let out = Command::new(didsee_bin())
+        .args([
+            "serve",
+            "--backend",
+            "fill",
+            "--service",
+            &service,
+            "--stream",
+            &topic,
+        ])
+        .env("DIDSEE_LOG", "warn")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert_eq!(err.matches("didsee cannot use").count(), 1, "{err}");
+    assert!(
+        err.contains("payload or header type") && err.contains("docs/protocol.md"),
+        "{err}"
+    );
+    assert_eq!(err.lines().count(), 1, "{err}");
+}

@@ -43,6 +43,10 @@ impl From<TransportError> for ClientError {
         match e {
             TransportError::InvalidServiceName { .. } => Self::InvalidFrame(e.to_string()),
             TransportError::Iceoryx2 { what, detail } => Self::Transport { what, detail },
+            TransportError::Incompatible { .. } => Self::Transport {
+                what: "stream service",
+                detail: e.to_string(),
+            },
         }
     }
 }

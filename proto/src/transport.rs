@@ -15,6 +15,16 @@ pub enum TransportError {
     InvalidServiceName { name: String, detail: String },
     #[error("iceoryx2 {what}: {detail}")]
     Iceoryx2 { what: &'static str, detail: String },
+    #[error(
+        "stream service '{service}' exists with settings didsee cannot use ({setting}; iceoryx2: \
+         {detail}): another process created it with other settings; every peer must use those \
+         of docs/protocol.md (\"Streaming mode\")"
+    )]
+    Incompatible {
+        service: String,
+        setting: &'static str,
+        detail: String,
+    },
 }
 
 impl TransportError {
@@ -90,13 +100,19 @@ pub fn node(name: &str) -> Result<Node<Ipc>, TransportError> {
 ///
 /// Frames keep a buffer of one per subscriber with safe overflow: when the daemon is slower than
 /// the camera, the camera's newest frame replaces the unread one (newest frame wins).
+///
+/// A peer that came first may have created a service with other settings (a camera that
+/// opened `TOPIC/ready` with iceoryx2's defaults). Such a service is opened as it is, asking
+/// for nothing, when the first open-or-create refuses it; if that fails too, the error names
+/// the setting the first attempt was refused for.
 pub fn open_stream(
     node: &Node<Ipc>,
     topic: &str,
 ) -> Result<(FramesService, EventService, CompletedService, EventService), TransportError> {
     let names = StreamNames::new(topic);
+    let frames_name = service_name(&names.frames)?;
     let frames = node
-        .service_builder(&service_name(&names.frames)?)
+        .service_builder(&frames_name)
         .publish_subscribe::<[u8]>()
         .user_header::<RequestHeader>()
         .enable_safe_overflow(true)
@@ -106,10 +122,17 @@ pub fn open_stream(
         .max_subscribers(4)
         .max_nodes(STREAM_MAX_NODES)
         .open_or_create()
-        .map_err(|e| TransportError::iceoryx2("stream frames service", e))?;
+        .or_else(|first| {
+            node.service_builder(&frames_name)
+                .publish_subscribe::<[u8]>()
+                .user_header::<RequestHeader>()
+                .open()
+                .map_err(|_| incompatible(&names.frames, &first))
+        })?;
     let frames_ready = event(node, &names.frames_ready)?;
+    let completed_name = service_name(&names.completed)?;
     let completed = node
-        .service_builder(&service_name(&names.completed)?)
+        .service_builder(&completed_name)
         .publish_subscribe::<[u8]>()
         .user_header::<ResponseHeader>()
         .enable_safe_overflow(true)
@@ -120,9 +143,42 @@ pub fn open_stream(
         .max_subscribers(STREAM_MAX_SUBSCRIBERS)
         .max_nodes(STREAM_MAX_NODES)
         .open_or_create()
-        .map_err(|e| TransportError::iceoryx2("stream completed service", e))?;
+        .or_else(|first| {
+            node.service_builder(&completed_name)
+                .publish_subscribe::<[u8]>()
+                .user_header::<ResponseHeader>()
+                .open()
+                .map_err(|_| incompatible(&names.completed, &first))
+        })?;
     let completed_ready = event(node, &names.completed_ready)?;
     Ok((frames, frames_ready, completed, completed_ready))
+}
+
+/// A stream service another process created with settings this one cannot use, named by the
+/// setting iceoryx2 refused (`DoesNotSupportRequestedAmountOfNotifiers`, ...).
+fn incompatible(service: &str, refusal: &impl core::fmt::Debug) -> TransportError {
+    let detail = format!("{refusal:?}");
+    let setting = [
+        ("Notifiers", "max_notifiers"),
+        ("Listeners", "max_listeners"),
+        ("Publishers", "max_publishers"),
+        ("Subscribers", "max_subscribers"),
+        ("Nodes", "max_nodes"),
+        ("BufferSize", "subscriber_max_buffer_size"),
+        ("Borrowed", "subscriber_max_borrowed_samples"),
+        ("History", "history_size"),
+        ("Overflow", "enable_safe_overflow"),
+        ("Type", "payload or header type"),
+        ("MessagingPattern", "messaging pattern"),
+    ]
+    .iter()
+    .find(|(k, _)| detail.contains(k))
+    .map_or("a setting", |(_, s)| s);
+    TransportError::Incompatible {
+        service: service.to_string(),
+        setting,
+        detail,
+    }
 }
 
 /// The services of a stream topic with the node that opened them, kept alive by a client-side
@@ -150,11 +206,17 @@ impl StreamServices {
 }
 
 fn event(node: &Node<Ipc>, name: &str) -> Result<EventService, TransportError> {
-    node.service_builder(&service_name(name)?)
+    let service = service_name(name)?;
+    node.service_builder(&service)
         .event()
         .max_notifiers(STREAM_MAX_NODES)
         .max_listeners(STREAM_MAX_NODES)
         .max_nodes(STREAM_MAX_NODES)
         .open_or_create()
-        .map_err(|e| TransportError::iceoryx2("stream event service", e))
+        .or_else(|first| {
+            node.service_builder(&service)
+                .event()
+                .open()
+                .map_err(|_| incompatible(name, &first))
+        })
 }

@@ -32,25 +32,32 @@ def _node():
     )
 
 
-def _event(node, name: str):
+def _event(node, name: str, as_it_is: bool = False):
+    builder = node.service_builder(iox2.ServiceName.new(name)).event()
+    if as_it_is:
+        return builder.open()
     return (
-        node.service_builder(iox2.ServiceName.new(name))
-        .event()
-        .max_notifiers(STREAM_MAX_NODES)
+        builder.max_notifiers(STREAM_MAX_NODES)
         .max_listeners(STREAM_MAX_NODES)
         .max_nodes(STREAM_MAX_NODES)
         .open_or_create()
     )
 
 
-def _open(what: str, build):
+def _open(what: str, build, build_as_it_is):
+    """The service with the settings of docs/protocol.md; one another process created with
+    other settings is opened as it is; an error names the refused setting."""
     try:
         return build()
-    except Exception as e:  # iceoryx2 raises its own exception types
-        raise DidseeError(
-            f"stream {what}: {e!r} (another process opened it with other settings; "
-            "docs/protocol.md lists the ones every peer must use)"
-        ) from None
+    except Exception as first:  # iceoryx2 raises its own exception types
+        try:
+            return build_as_it_is()
+        except Exception:
+            raise DidseeError(
+                f"stream service {what} exists with settings didsee cannot use ({first!r}): "
+                "another process created it with other settings; every peer must use those "
+                'of docs/protocol.md ("Streaming mode")'
+            ) from None
 
 
 class FramePublisher:
@@ -61,11 +68,14 @@ class FramePublisher:
         iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
         self.topic = topic
         self._node = _node()
-        self._frames = _open(
-            f"'{topic}'",
-            lambda: self._node.service_builder(iox2.ServiceName.new(topic))
+        frames = lambda: (  # noqa: E731
+            self._node.service_builder(iox2.ServiceName.new(topic))
             .publish_subscribe(_U8_SLICE)
             .user_header(p.RequestHeader)
+        )
+        self._frames = _open(
+            f"'{topic}'",
+            lambda: frames()
             .enable_safe_overflow(True)
             .subscriber_max_buffer_size(1)
             .history_size(0)
@@ -73,8 +83,12 @@ class FramePublisher:
             .max_subscribers(4)
             .max_nodes(STREAM_MAX_NODES)
             .open_or_create(),
+            lambda: frames().open(),
         )
-        self._ready_service = _open(f"'{topic}/ready'", lambda: _event(self._node, f"{topic}/ready"))
+        ready = f"{topic}/ready"
+        self._ready_service = _open(
+            f"'{ready}'", lambda: _event(self._node, ready), lambda: _event(self._node, ready, True)
+        )
         self._publisher = (
             self._frames.publisher_builder()
             .initial_max_slice_len(1)
@@ -128,11 +142,14 @@ class CompletedSubscriber:
         iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
         self.topic = topic
         self._node = _node()
-        self._completed = _open(
-            f"'{topic}/completed'",
-            lambda: self._node.service_builder(iox2.ServiceName.new(f"{topic}/completed"))
+        completed = lambda: (  # noqa: E731
+            self._node.service_builder(iox2.ServiceName.new(f"{topic}/completed"))
             .publish_subscribe(_U8_SLICE)
             .user_header(p.ResponseHeader)
+        )
+        self._completed = _open(
+            f"'{topic}/completed'",
+            lambda: completed()
             .enable_safe_overflow(True)
             .subscriber_max_buffer_size(2)
             .subscriber_max_borrowed_samples(2)
@@ -141,9 +158,11 @@ class CompletedSubscriber:
             .max_subscribers(STREAM_MAX_SUBSCRIBERS)
             .max_nodes(STREAM_MAX_NODES)
             .open_or_create(),
+            lambda: completed().open(),
         )
+        ready = f"{topic}/completed/ready"
         self._ready_service = _open(
-            f"'{topic}/completed/ready'", lambda: _event(self._node, f"{topic}/completed/ready")
+            f"'{ready}'", lambda: _event(self._node, ready), lambda: _event(self._node, ready, True)
         )
         self._subscriber = self._completed.subscriber_builder().create()
         self._listener = self._ready_service.listener_builder().create()

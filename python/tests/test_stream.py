@@ -94,3 +94,20 @@ def test_a_bad_frame_is_the_status_exception_and_not_counted_completed(stream):
     sub.close()
     with pytest.raises(ValueError, match="frame_seq"):
         dc.FramePublisher(topic).publish(*frame_of(1), depth_scale=0.001, frame_seq=0)
+
+
+def test_a_camera_that_created_the_events_with_defaults_still_streams():
+    import iceoryx2 as iox2
+
+    topic = f"didsee-pytest/{os.getpid()}/early-camera"
+    node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
+    early = node.service_builder(iox2.ServiceName.new(f"{topic}/ready")).event().create()
+    d = Daemon(f"didsee-pytest/{os.getpid()}/early", "--stream", topic)
+    try:
+        with dc.FramePublisher(topic) as camera, dc.CompletedSubscriber(topic) as sub:
+            camera.publish(*frame_of(9), depth_scale=0.001, frame_seq=9)
+            with sub.next(5.0) as done:
+                check(done, [])
+    finally:
+        d.stop()
+        del early
