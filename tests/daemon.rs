@@ -396,6 +396,59 @@ fn complete_passes_negative_numbers_to_the_validation() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A depth image read with the wrong scale is loud: a 0.1 mm PNG read with the default 1 mm
+/// scale warns naming --depth-scale (exit status 0: the answer is valid); depth that leaves no
+/// valid pixel at all is exit status 1. summary.json says how much of the frame has depth.
+#[test]
+fn a_wrong_depth_scale_warns_and_no_valid_depth_fails() {
+    let service = unique_service("depth-scale");
+    let _daemon = start_daemon(&service, &[]);
+    let dir = std::env::temp_dir().join(format!("didsee-scale-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (w, h) = (32, 24);
+    didsee_lab::io::write::rgb8(&dir.join("rgb.png"), w, h, vec![120; w * h * 3]).unwrap();
+    // 0.8 m in 0.1 mm units (D405, this project's synthetic data).
+    didsee_lab::io::write::gray16(&dir.join("depth.png"), w, h, vec![8000; w * h]).unwrap();
+    let complete = |extra: &[&str]| {
+        Command::new(didsee_bin())
+            .args(["complete", "--rgb"])
+            .arg(dir.join("rgb.png"))
+            .arg("--depth")
+            .arg(dir.join("depth.png"))
+            .args(["--service", &service, "--out"])
+            .arg(dir.join("out"))
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = complete(&[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("warning: median sensor depth 8.00 m") && err.contains("--depth-scale"),
+        "{err}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("out/summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["coverage"]["valid_depth"], 1.0, "{summary}");
+    assert!(summary["warning"].as_str().unwrap().contains("depth scale"));
+
+    let out = complete(&["--depth-scale", "0.0001"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success() && !err.contains("warning"), "{err}");
+
+    // Every pixel outside the range: nothing valid in, nothing valid out.
+    let out = complete(&["--range", "0.3,1.5"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("0.0 % of depth pixels are valid inside [0.3, 1.5] m")
+            && err.contains("no valid pixel"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// One largest-frame request does not grow the daemon's shared memory: a client under a 4 GiB
 /// address-space limit (as in many robot containers) is served after it, and a larger frame
 /// is refused naming `--max-frame`.

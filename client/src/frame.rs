@@ -258,6 +258,8 @@ pub struct Completed {
     pub round_trip: Duration,
     pub frame_seq: u64,
     pub capture_time_ns: u64,
+    /// The daemon's warning about the input (a depth scale that looks wrong), if any.
+    pub warning: Option<String>,
 }
 
 impl Completed {
@@ -279,6 +281,7 @@ impl Completed {
             round_trip,
             frame_seq: h.frame_seq,
             capture_time_ns: h.capture_time_ns,
+            warning: h.warning(),
         }
     }
 }

@@ -298,12 +298,14 @@ pub struct ResponseHeader {
     pub range_max_m: f32,
     /// Number of classes in the class map (0 when absent).
     pub num_classes: u32,
-    pub reserved: u32,
+    /// `ResponseWarnings` bits; the text of the first is in `error_message` (status Ok).
+    pub warnings: u32,
     pub timings: StageTimingsUs,
     /// Echoed from the request.
     pub frame_seq: u64,
     pub capture_time_ns: u64,
-    /// NUL-padded UTF-8; empty for `Ok`.
+    /// NUL-padded UTF-8: the error for a non-Ok status; for `Ok`, the warning when
+    /// `warnings` is non-zero, else empty.
     pub error_message: [u8; ERROR_MESSAGE_LEN],
 }
 
@@ -321,7 +323,7 @@ impl Default for ResponseHeader {
             range_min_m: 0.0,
             range_max_m: 0.0,
             num_classes: 0,
-            reserved: 0,
+            warnings: 0,
             timings: StageTimingsUs::default(),
             frame_seq: 0,
             capture_time_ns: 0,
@@ -346,6 +348,19 @@ impl ResponseHeader {
     pub fn status(&self) -> Option<Status> {
         Status::from_wire(self.status)
     }
+    /// The warning of a completed answer, if it carries one.
+    pub fn warning(&self) -> Option<String> {
+        (self.status == Status::Ok as u32 && self.warnings != 0).then(|| self.error_message())
+    }
+}
+
+/// Bits of `ResponseHeader::warnings`: the answer is valid, but the input looks wrong.
+pub struct ResponseWarnings;
+
+impl ResponseWarnings {
+    /// Little valid sensor depth, or depth far outside what RGB-D cameras measure: the depth
+    /// scale is probably wrong.
+    pub const DEPTH_SCALE: u32 = 0x1;
 }
 
 /// `msg` truncated at a char boundary to fit `ERROR_MESSAGE_LEN - 1` bytes, NUL-padded.

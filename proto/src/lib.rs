@@ -22,8 +22,8 @@ mod view;
 
 pub use header::{
     fixed_str, ColorEncoding, DepthEncoding, RequestFlags, RequestHeader, RequestKind,
-    ResponseHeader, ResponseSections, StageTimingsUs, Status, ERROR_MESSAGE_LEN, MAGIC,
-    PROTOCOL_VERSION,
+    ResponseHeader, ResponseSections, ResponseWarnings, StageTimingsUs, Status, ERROR_MESSAGE_LEN,
+    MAGIC, PROTOCOL_VERSION,
 };
 pub use intrinsics::Intrinsics;
 pub use layout::{align_up, RequestLayout, ResponseLayout, SECTION_ALIGN};

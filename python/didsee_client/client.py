@@ -172,6 +172,7 @@ class Completed:
     timings_us: daemon stage timings plus the client's round trip, in microseconds.
     depth_range_m: the (min, max) metres the model normalised the depth into.
     frame_seq: the camera frame counter, echoed (streaming mode).
+    warning: the daemon's warning about the input (a depth scale that looks wrong), or None.
     """
 
     _ARRAYS = ("depth", "class_map", "points", "source_map")
@@ -185,6 +186,7 @@ class Completed:
         self.request_id = request_id
         self.depth_range_m = depth_range_m
         self.frame_seq = frame_seq
+        self.warning = None
 
     def __getattr__(self, name):
         if name in Completed._ARRAYS:
@@ -262,6 +264,8 @@ def _completed(response, round_trip_us: float, copy: bool, held: list) -> Comple
     )
     del buf
     result = Completed(arrays, timings, request_id, depth_range, lease, frame_seq)
+    if h.warnings:
+        result.warning = h.error_message.decode("utf-8", "replace")
     del lease
     if copy:
         result._copy_arrays()

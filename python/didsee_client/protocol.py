@@ -32,6 +32,8 @@ SECTION_POINTS = 0x4
 SECTION_JSON = 0x8
 SECTION_SOURCE_MAP = 0x10
 
+WARNING_DEPTH_SCALE = 0x1
+
 SOURCE_SENSOR = 0
 SOURCE_MODEL = 1
 SOURCE_FILL = 2
@@ -116,7 +118,7 @@ class ResponseHeader(ctypes.Structure):
         ("range_min_m", ctypes.c_float),
         ("range_max_m", ctypes.c_float),
         ("num_classes", ctypes.c_uint32),
-        ("reserved", ctypes.c_uint32),
+        ("warnings", ctypes.c_uint32),
         ("timings", StageTimingsUs),
         ("frame_seq", ctypes.c_uint64),
         ("capture_time_ns", ctypes.c_uint64),

@@ -209,3 +209,13 @@ def test_holding_too_many_answers_is_the_clients_own_error(daemon):
         held.clear()
         r = c.complete(rgb, depth_mm, depth_scale=0.001, copy=True)
         assert r.depth.shape == depth_mm.shape
+
+
+def test_a_depth_scale_that_looks_wrong_is_a_warning(daemon):
+    rgb, depth_mm, _ = frame()
+    with dc.Client(daemon.service) as c:
+        ok = c.complete(rgb, depth_mm, depth_scale=0.001, copy=True)
+        assert ok.warning is None
+        # Millimetres read as 0.1 mm: the median lands at 0.09 m.
+        r = c.complete(rgb, depth_mm, depth_scale=0.0001, copy=True)
+    assert "depth scale" in r.warning and "0.0001" in r.warning, r.warning

@@ -107,7 +107,40 @@ pub fn run(a: CompleteArgs) -> Result<()> {
     let done = client.complete(&frame)?;
     write_outputs(&a.out, &done, &rgb)?;
     println!("wrote {}", a.out.display());
+    if let Some(w) = &done.warning {
+        eprintln!("didsee: warning: {w} (set it with --depth-scale, metres per unit)");
+    }
+    if !done.depth_m.iter().any(|d| d.is_finite()) {
+        bail!(
+            "the completed depth has no valid pixel (the files in {} say so too): check \
+             --depth-scale and --range",
+            a.out.display()
+        );
+    }
     Ok(())
+}
+
+/// Fractions of the frame: valid completed depth, and where it came from.
+fn coverage(done: &Completed) -> serde_json::Value {
+    let n = done.depth_m.len().max(1) as f64;
+    let share = |count: usize| (count as f64 / n * 1e4).round() / 1e4;
+    let valid = done.depth_m.iter().filter(|d| d.is_finite()).count();
+    let from = |s: u8| {
+        done.source_map
+            .as_ref()
+            .map(|m| share(m.iter().filter(|&&v| v == s).count()))
+    };
+    let classes = done.class_map.as_ref().map(|m| {
+        let count = |c: u8| share(m.iter().filter(|&&v| v == c).count());
+        json!({"background": count(0), "diffuse": count(1), "transparent": count(2), "specular": count(3)})
+    });
+    json!({
+        "valid_depth": share(valid),
+        "sensor": from(0),
+        "model": from(1),
+        "fill": from(2),
+        "classes": classes,
+    })
 }
 
 /// Writes depth.png (mm), depth.npy (m), depth_color.png, source.png, class.png, points.ply,
@@ -152,6 +185,8 @@ pub fn write_outputs(out: &Path, done: &Completed, rgb: &[u8]) -> Result<()> {
         },
         "points": points,
         "depth_range_m": done.range.map(|r| [r.min_m, r.max_m]),
+        "coverage": coverage(done),
+        "warning": done.warning,
         "timings_us": {
             "queue_wait": done.timings.queue_wait_us,
             "preprocess": done.timings.preprocess_us,

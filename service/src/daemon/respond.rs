@@ -5,8 +5,9 @@ use std::mem::MaybeUninit;
 use std::time::{Duration, Instant};
 
 use didsee_proto::{
-    validate_request, Limits, ProtocolError, RequestHeader, RequestKind, RequestView,
-    ResponseHeader, ResponseLayout, ResponseSections, Status, ValidRequest,
+    validate_request, DepthRange, DepthView, Limits, ProtocolError, RequestHeader, RequestKind,
+    RequestView, ResponseHeader, ResponseLayout, ResponseSections, ResponseWarnings, Status,
+    ValidRequest,
 };
 use tracing::debug;
 
@@ -367,6 +368,11 @@ fn finish(
             0
         };
     header.num_classes = if has_class { out.num_classes } else { 0 };
+    if let Some(w) = depth_scale_warning(&slot.depth_in_m, &job.view.depth, valid.range) {
+        header.warnings |= ResponseWarnings::DEPTH_SCALE;
+        header.set_error_message(&w);
+        debug!(request_id = h.request_id, warning = %w, "suspicious input depth");
+    }
     if let Some(r) = out.range {
         header.range_min_m = r.min_m;
         header.range_max_m = r.max_m;
@@ -395,6 +401,58 @@ fn finish(
     }
 }
 
+/// Fewer valid pixels than this fraction of the frame make an answer warn.
+const MIN_VALID_FRACTION: f64 = 0.02;
+/// A median sensor depth outside these metres makes an answer warn: RGB-D cameras (structured
+/// light, stereo, time of flight) measure well between about 0.1 and 6 m, and a depth scale
+/// off by 10x (0.1 mm read as mm) lands outside.
+const PLAUSIBLE_MEDIAN_M: (f32, f32) = (0.1, 6.0);
+
+/// The warning for sensor depth (`depth_in_m`: after the scale and the range, NaN = not
+/// valid) that points at a wrong depth scale, if any.
+pub fn depth_scale_warning(
+    depth_in_m: &[f32],
+    depth: &DepthView<'_>,
+    range: Option<DepthRange>,
+) -> Option<String> {
+    if depth_in_m.is_empty() {
+        return None;
+    }
+    let scale = match depth {
+        DepthView::U16 {
+            scale_m_per_unit, ..
+        } => format!("depth_scale_m_per_unit {scale_m_per_unit}"),
+        DepthView::F32Metres(_) => "f32 depth in metres".to_string(),
+    };
+    // Every 7th pixel is plenty for a fraction and a median, and costs little per request.
+    let mut sample: Vec<f32> = depth_in_m
+        .iter()
+        .step_by(7)
+        .copied()
+        .filter(|d| d.is_finite())
+        .collect();
+    let fraction = sample.len() as f64 / depth_in_m.len().div_ceil(7) as f64;
+    if fraction < MIN_VALID_FRACTION {
+        let inside = range.map_or(String::new(), |r| {
+            format!(" inside [{}, {}] m", r.min_m, r.max_m)
+        });
+        return Some(format!(
+            "{:.1} % of depth pixels are valid{inside}: is the depth scale right ({scale})?",
+            100.0 * fraction
+        ));
+    }
+    let mid = sample.len() / 2;
+    let (_, median, _) = sample.select_nth_unstable_by(mid, f32::total_cmp);
+    let median = *median;
+    (median < PLAUSIBLE_MEDIAN_M.0 || median > PLAUSIBLE_MEDIAN_M.1).then(|| {
+        format!(
+            "median sensor depth {median:.2} m, outside the {}-{} m RGB-D cameras measure: is \
+             the depth scale right ({scale})?",
+            PLAUSIBLE_MEDIAN_M.0, PLAUSIBLE_MEDIAN_M.1
+        )
+    })
+}
+
 /// Validates and runs one request (a batch of one), refusing it over `max_memory`.
 #[allow(clippy::too_many_arguments)]
 pub fn handle(
@@ -420,5 +478,46 @@ pub fn handle(
                     )
                 }),
         },
+    }
+}
+
+#[cfg(test)]
+mod depth_scale_tests {
+    use super::*;
+
+    fn units(v: &[u16], scale: f32) -> DepthView<'_> {
+        DepthView::U16 {
+            units: v.into(),
+            scale_m_per_unit: scale,
+        }
+    }
+
+    #[test]
+    fn plausible_depth_has_no_warning_implausible_names_the_scale() {
+        let mm = vec![800u16; 100];
+        let d = |scale: f32| -> Vec<f32> { mm.iter().map(|&u| u as f32 * scale).collect() };
+        assert_eq!(
+            depth_scale_warning(&d(0.001), &units(&mm, 0.001), None),
+            None
+        );
+        let w = depth_scale_warning(&d(0.01), &units(&mm, 0.01), None).unwrap();
+        assert!(
+            w.contains("median sensor depth 8.00 m") && w.contains("0.01"),
+            "{w}"
+        );
+        let w = depth_scale_warning(&d(0.0001), &units(&mm, 0.0001), None).unwrap();
+        assert!(w.contains("0.08 m"), "{w}");
+        let range = DepthRange::new(0.3, 1.5).ok();
+        let none = vec![f32::NAN; 100];
+        let w = depth_scale_warning(&none, &units(&mm, 0.01), range).unwrap();
+        assert!(
+            w.starts_with("0.0 % of depth pixels are valid inside [0.3, 1.5] m"),
+            "{w}"
+        );
+        // A frame that is mostly holes but has a few valid pixels (3 %) is not warned about.
+        let few: Vec<f32> = (0..700)
+            .map(|i| if i % 33 == 0 { 0.8 } else { f32::NAN })
+            .collect();
+        assert_eq!(depth_scale_warning(&few, &units(&mm, 0.001), None), None);
     }
 }
