@@ -329,3 +329,41 @@ fn a_streamed_frame_over_the_memory_budget_is_refused_at_once() {
         "{text}"
     );
 }
+
+/// Streaming through the model backend: each completed frame's sensor-kept pixels are its own
+/// frame's depth (the subscriber's torn check works for a backend that is not the identity).
+#[test]
+fn streamed_frames_through_the_model_are_not_torn() {
+    let service = unique_service("model-stream");
+    let topic = format!("{service}/camera");
+    let model = tiny_model();
+    let model = model.to_str().unwrap();
+    let _daemon = start_daemon(
+        &service,
+        &["--backend", "didsee", "--model", model, "--stream", &topic],
+    );
+    let mut sub = Proc::spawn(loadgen(&["subscribe", "--topic", &topic, "--idle-s", "3"]));
+    sub.expect_line("subscribed", std::time::Duration::from_secs(10));
+    run_ok(loadgen(&[
+        "camera",
+        "--topic",
+        &topic,
+        "--width",
+        "64",
+        "--height",
+        "48",
+        "--rate-hz",
+        "20",
+        "--count",
+        "20",
+    ]));
+    let _ = sub.wait_exit(std::time::Duration::from_secs(30));
+    let rest = sub.rest();
+    let seen = rest
+        .iter()
+        .find_map(|l| l.strip_prefix("seen "))
+        .map_or(0, |l| l.split(' ').count());
+    assert!(seen >= 2, "{rest:?}");
+    assert!(rest.iter().any(|l| l == "torn 0"), "{rest:?}");
+    assert!(rest.iter().any(|l| l == "unchecked 0"), "{rest:?}");
+}

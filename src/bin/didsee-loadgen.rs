@@ -87,7 +87,8 @@ enum Mode {
         #[arg(long, default_value_t = 400)]
         count: u64,
     },
-    /// Receives completed frames and checks that none is torn.
+    /// Receives completed frames and checks that none is torn: the pixels that kept the sensor's
+    /// depth hold the depth of the frame named by `frame_seq` ("unchecked": frames with none).
     Subscribe {
         #[arg(long)]
         topic: String,
@@ -419,7 +420,8 @@ fn camera(topic: &str, w: u32, h: u32, rate_hz: f64, count: u64) -> Result<()> {
         let depth: Vec<u16> = (0..(w * h) as usize)
             .map(|i| if i % 29 == 3 { 0 } else { mm })
             .collect();
-        let mut frame = Frame::realsense(w, h, &color, &depth, 0.001);
+        // The source map tells a subscriber which pixels hold this frame's own sensor depth.
+        let mut frame = Frame::realsense(w, h, &color, &depth, 0.001).with_source_map();
         frame.frame_seq = seq;
         publisher.publish(&frame).context("publish")?;
         let next = start + period * seq as u32;
@@ -437,12 +439,26 @@ fn subscribe(topic: &str, idle_s: f64) -> Result<()> {
     let sub = CompletedSubscriber::new(topic)?;
     say("subscribed");
     let mut seen = Vec::new();
-    let mut torn = 0;
+    let (mut torn, mut unchecked) = (0, 0);
     while let Some(frame) = sub.next_newest(Duration::from_secs_f64(idle_s))? {
         let seq = frame.header().frame_seq;
         let view = frame.view()?;
         let want = (300 + (seq % 1000) as u16) as f32 * 0.001;
-        if view.depth_m.iter().any(|&d| (d - want).abs() > 1e-6) {
+        // Pixels whose depth is the sensor's must be this frame's (any backend keeps those
+        // exactly); without a source map, every pixel (the identity-like `fill`).
+        let kept: Vec<f32> = match view.source_map {
+            Some(src) => view
+                .depth_m
+                .iter()
+                .zip(src)
+                .filter(|(_, &s)| s == 0)
+                .map(|(&d, _)| d)
+                .collect(),
+            None => view.depth_m.to_vec(),
+        };
+        if kept.is_empty() {
+            unchecked += 1;
+        } else if kept.iter().any(|&d| (d - want).abs() > 1e-6) {
             torn += 1;
         }
         seen.push(seq);
@@ -450,6 +466,7 @@ fn subscribe(topic: &str, idle_s: f64) -> Result<()> {
     let list: Vec<String> = seen.iter().map(u64::to_string).collect();
     say(format!("seen {}", list.join(" ")));
     say(format!("torn {torn}"));
+    say(format!("unchecked {unchecked}"));
     Ok(())
 }
 
