@@ -656,3 +656,34 @@ fn an_unusable_stream_service_is_one_message_naming_the_setting() {
     );
     assert_eq!(err.lines().count(), 1, "{err}");
 }
+
+/// `didsee demo --service NAME` uses a daemon that is already running (here `fill`).
+#[test]
+fn demo_runs_against_a_running_daemon() {
+    let service = unique_service("demo");
+    let _daemon = start_daemon(&service, &[]);
+    let dir = std::env::temp_dir().join(format!("didsee-demo-{}", std::process::id()));
+    let out = Command::new(didsee_bin())
+        .args(["demo", "--service", &service, "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        text.contains(&format!("using the daemon on service '{service}'"))
+            && text.contains("vs ground truth: raw depth covers"),
+        "{text}"
+    );
+    assert!(dir.join("completed/depth.npy").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+    let both = Command::new(didsee_bin())
+        .args(["demo", "--service", &service, "--backend", "fill"])
+        .output()
+        .unwrap();
+    assert!(!both.status.success());
+}

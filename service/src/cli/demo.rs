@@ -43,7 +43,9 @@ fn report_against_ground_truth(result: &Path, s: &SampleFrame) -> Result<()> {
     Ok(())
 }
 
-pub fn run(out: &Path, backend: &str) -> Result<()> {
+/// Runs the demo against the daemon on `service`, or (without one) a daemon of its own
+/// running `backend` (default: the embedded model).
+pub fn run(out: &Path, backend: Option<&str>, service: Option<&str>) -> Result<()> {
     let exe = std::env::current_exe().context("locating the didsee binary")?;
     let input = out.join("input");
     std::fs::create_dir_all(&input).with_context(|| format!("creating {}", input.display()))?;
@@ -56,10 +58,20 @@ pub fn run(out: &Path, backend: &str) -> Result<()> {
     write::depth_png_mm(&depth_path, &raw_m, w, h)?;
     write::depth_png_mm(&input.join("depth_gt_mm.png"), &s.gt_depth_m, w, h)?;
 
-    let service = format!("didsee/demo-{}", std::process::id());
-    println!("starting daemon (backend {backend}) on service '{service}'");
-    let args = ["--backend", backend, "--service", &service].map(String::from);
-    let _daemon = DaemonChild::start(&args, None, Duration::from_secs(60))?;
+    let (service, _daemon) = match service {
+        Some(service) => {
+            println!("using the daemon on service '{service}'");
+            (service.to_string(), None)
+        }
+        None => {
+            let backend = backend.unwrap_or("didsee");
+            let service = format!("didsee/demo-{}", std::process::id());
+            println!("starting daemon (backend {backend}) on service '{service}'");
+            let args = ["--backend", backend, "--service", &service].map(String::from);
+            let daemon = DaemonChild::start(&args, None, Duration::from_secs(60))?;
+            (service, Some(daemon))
+        }
+    };
     let [fx, fy, cx, cy] = s.intrinsics;
     let k = format!("{fx},{fy},{cx},{cy}");
     let result = out.join("completed");

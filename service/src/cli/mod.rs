@@ -76,8 +76,11 @@ enum Command {
         #[arg(long, default_value = "didsee-demo")]
         out: PathBuf,
         /// Backend the demo daemon runs (default: the embedded DidSee model).
-        #[arg(long, default_value = "didsee")]
-        backend: String,
+        #[arg(long, conflicts_with = "service")]
+        backend: Option<String>,
+        /// Use the daemon already serving this service name instead of starting one.
+        #[arg(long)]
+        service: Option<String>,
     },
 }
 
@@ -94,6 +97,10 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::InitSmall(a) => train::init_small(a),
         Command::EvalExamples { out } => eval::write_examples(&out),
         Command::Bench(b) => bench::run(b),
-        Command::Demo { out, backend } => demo::run(&out, &backend),
+        Command::Demo {
+            out,
+            backend,
+            service,
+        } => demo::run(&out, backend.as_deref(), service.as_deref()),
     }
 }
