@@ -181,3 +181,31 @@ fn eval_through_a_daemon_matches_in_process() {
     daemon.wait().unwrap();
     assert_eq!(means[0], means[1]);
 }
+
+#[test]
+fn eval_examples_writes_every_layout_and_each_evaluates() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = didsee(&["eval-examples", "--out", path(dir.path())]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for dataset in ["transcg", "clearpose", "dreds", "std", "synthetic"] {
+        let out = tempfile::tempdir().unwrap();
+        let root = dir.path().join(dataset);
+        let o = didsee(&[
+            "eval",
+            "--dataset",
+            dataset,
+            "--root",
+            path(&root),
+            "--backend",
+            "fill",
+            "--out",
+            path(out.path()),
+        ]);
+        assert!(
+            o.status.success(),
+            "{dataset}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        assert!(out.path().join("report.md").exists(), "{dataset}");
+    }
+}

@@ -246,8 +246,16 @@ pub fn write_examples(out: &std::path::Path) -> Result<()> {
     fixture::clearpose(&out.join("clearpose"))?;
     fixture::dreds(&out.join("dreds"))?;
     fixture::std_dataset(&out.join("std"))?;
+    // Four frames of the synthetic layout (`didsee synth`), the one with class maps.
+    let synthetic = didsee_lab::synth::SynthConfig {
+        seed: 2,
+        count: 4,
+        width: 160,
+        height: 120,
+    };
+    didsee_lab::synth::generate(&synthetic, &out.join("synthetic"), 1, &|_| {})?;
     println!(
-        "wrote {}/{{transcg,clearpose,dreds,std}}: try `didsee eval --dataset transcg --root {}/transcg --backend fill --out eval-out`",
+        "wrote {}/{{transcg,clearpose,dreds,std,synthetic}}: try `didsee eval --dataset transcg --root {}/transcg --backend fill --out eval-out`",
         out.display(),
         out.display()
     );

@@ -45,10 +45,10 @@ enum Command {
     /// Evaluate backends on a dataset (TransCG, ClearPose, DREDS, STD, didsee synth's) and
     /// write reports.
     Eval(Box<eval::EvalArgs>),
-    /// Write tiny example datasets in the exact TransCG, ClearPose, DREDS and STD layouts (for
-    /// trying `didsee eval` without the real data).
+    /// Write tiny example datasets in the exact TransCG, ClearPose, DREDS and STD layouts and
+    /// this project's synthetic one (for trying `didsee eval` without the real data).
     EvalExamples {
-        /// Output folder (gets transcg/, clearpose/, dreds/, std/).
+        /// Output folder (gets transcg/, clearpose/, dreds/, std/, synthetic/).
         #[arg(long)]
         out: PathBuf,
     },
