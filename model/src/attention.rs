@@ -8,6 +8,36 @@ use crate::blocks::conv1x1;
 use crate::error::Result;
 use crate::layers::{geglu, group_norm, layer_norm, softmax_scaled_last_dim, GroupNorm, LayerNorm};
 
+/// Bytes of attention scores one chunk of queries may hold (f32, every sample and head).
+pub const SCORE_CHUNK_BYTES: usize = 64 << 20;
+
+/// softmax(q k^T * scale) v for q [B, H, N, D], k and v [B, H, M, D], taking the queries
+/// `rows` at a time so that the [N x M] scores never exist whole: memory grows linearly with
+/// the tokens, not quadratically. Each query row's softmax is over all keys, so the result is
+/// the one of a single piece.
+pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, rows: usize) -> Result<Tensor> {
+    let n = q.dim(2)?;
+    let kt = k.t()?;
+    if rows >= n {
+        let probs = softmax_scaled_last_dim(&q.matmul(&kt)?, scale)?;
+        return Ok(probs.matmul(v)?);
+    }
+    let rows = rows.max(1);
+    let mut parts = Vec::with_capacity(n.div_ceil(rows));
+    for start in (0..n).step_by(rows) {
+        let qs = q.narrow(2, start, rows.min(n - start))?.contiguous()?;
+        let probs = softmax_scaled_last_dim(&qs.matmul(&kt)?, scale)?;
+        parts.push(probs.matmul(v)?);
+    }
+    Ok(Tensor::cat(&parts, 2)?)
+}
+
+/// Query rows per chunk so that `samples_heads` x rows x `keys` f32 scores fit in
+/// `SCORE_CHUNK_BYTES` (at least one row).
+pub fn query_rows_per_chunk(samples_heads: usize, keys: usize) -> usize {
+    (SCORE_CHUNK_BYTES / (4 * samples_heads * keys).max(1)).max(1)
+}
+
 /// Where a self-attention layer takes its keys and values from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SelfAttentionMode {
@@ -89,8 +119,9 @@ impl Attention {
             }
         };
         let (k, v) = (self.split_heads(&k)?, self.split_heads(&v)?);
-        let probs = softmax_scaled_last_dim(&q.matmul(&k.t()?)?, self.scale)?;
-        let out = probs.matmul(&v)?; // [B, H, N, D]
+        let (b, h, _, _) = q.dims4()?;
+        let rows = query_rows_per_chunk(b * h, k.dim(2)?);
+        let out = attend(&q, &k, &v, self.scale, rows)?; // [B, H, N, D]
         let (b, h, n, d) = out.dims4()?;
         let out = out.transpose(1, 2)?.reshape((b, n, h * d))?;
         Ok(self.to_out.forward(&out)?)
@@ -260,6 +291,31 @@ impl SpatialSelfAttention {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn attention_in_query_chunks_equals_one_piece() {
+        let dev = candle_core::Device::Cpu;
+        let q = Tensor::randn(0f32, 1.0, (2, 3, 37, 8), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (2, 3, 53, 8), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (2, 3, 53, 8), &dev).unwrap();
+        let whole = attend(&q, &k, &v, 0.35, 37).unwrap();
+        for rows in [1, 5, 36] {
+            let chunked = attend(&q, &k, &v, 0.35, rows).unwrap();
+            let e = (&chunked - &whole)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(e < 1e-6, "rows {rows}: {e}");
+        }
+        // 64 MiB of scores: 6 sample-heads x 10 000 keys leave 279 query rows per chunk.
+        assert_eq!(query_rows_per_chunk(6, 10_000), 279);
+    }
     use candle_core::{DType, Device};
     use std::collections::HashMap;
 
