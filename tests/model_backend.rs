@@ -250,7 +250,7 @@ fn sigterm_during_a_long_request_stops_the_daemon_promptly() {
 
 /// A frame whose estimated memory exceeds `--max-memory` is refused at once with a message
 /// naming the estimate and the budget, and the daemon keeps serving frames that fit. (The
-/// tiny model attends at half resolution: a 640x480 frame would need hundreds of GiB.)
+/// tiny model at 1920x1080: about 0.84 GiB, most of it its full-resolution activations.)
 #[test]
 fn a_frame_over_the_memory_budget_is_refused_at_once() {
     let service = unique_service("budget");
@@ -258,20 +258,27 @@ fn a_frame_over_the_memory_budget_is_refused_at_once() {
     let model = model.to_str().unwrap();
     let _daemon = start_daemon(
         &service,
-        &["--backend", "didsee", "--model", model, "--max-memory", "1"],
+        &[
+            "--backend",
+            "didsee",
+            "--model",
+            model,
+            "--max-memory",
+            "0.5",
+        ],
     );
     let mut client = Client::connect(&service).unwrap();
-    let (rgb, depth_mm) = frame_data(640, 480, false);
+    let (rgb, depth_mm) = frame_data(1920, 1080, false);
     let t = std::time::Instant::now();
     let err = client
-        .complete(&Frame::realsense(640, 480, &rgb, &depth_mm, 0.001))
+        .complete(&Frame::realsense(1920, 1080, &rgb, &depth_mm, 0.001))
         .unwrap_err()
         .to_string();
     eprintln!("refused in {:?}: {err}", t.elapsed());
     assert!(
         err.contains("OverMemoryBudget")
             && err.contains("GiB")
-            && err.contains("1.00 GiB")
+            && err.contains("0.50 GiB")
             && err.contains("--max-memory"),
         "{err}"
     );
@@ -298,17 +305,17 @@ fn a_streamed_frame_over_the_memory_budget_is_refused_at_once() {
             "--model",
             model,
             "--max-memory",
-            "1",
+            "0.5",
             "--stream",
             &topic,
         ],
     );
     let subscriber = CompletedSubscriber::new(&topic).unwrap();
     let mut publisher = FramePublisher::new(&topic).unwrap();
-    let (rgb, depth_mm) = frame_data(640, 480, false);
+    let (rgb, depth_mm) = frame_data(1920, 1080, false);
     let t = std::time::Instant::now();
     publisher
-        .publish(&Frame::realsense(640, 480, &rgb, &depth_mm, 0.001))
+        .publish(&Frame::realsense(1920, 1080, &rgb, &depth_mm, 0.001))
         .unwrap();
     let answer = subscriber
         .next_newest(std::time::Duration::from_secs(30))

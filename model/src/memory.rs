@@ -1,18 +1,25 @@
 //! An estimate of the memory one prediction needs beyond the weights, from the configs and
 //! the frame size alone, so a caller can refuse a frame before running out of memory.
 //!
-//! The terms that grow fastest dominate: the attention score matrices (queries x keys per
-//! head, held whole, quadratic in the tokens; the cross-task attention joins both tasks'
-//! tokens) and the autoencoder's full-resolution activations (which run one image at a
-//! time). A factor covers the temporaries alive next to each.
+//! The largest terms: the autoencoder's full-resolution activations (it runs one image at a
+//! time), the UNet's skip tensors, and the attention scores, which are computed a chunk of
+//! queries at a time (`attention::SCORE_CHUNK_BYTES`), so they are bounded instead of
+//! quadratic in the tokens. A factor covers the temporaries alive next to each.
 
+use crate::attention::SCORE_CHUNK_BYTES;
 use crate::pipeline::DidSee;
 
 const F32: u64 = 4;
-/// Tensors of one block's size alive at once (input, residual, normalised, output, ...).
-const LIVE_ACTIVATIONS: u64 = 6;
+/// Tensors of one block's size alive at once (input, residual, normalised, output, ...);
+/// calibrated on peak RSS (docs/measurements.md).
+const LIVE_ACTIVATIONS: u64 = 8;
 /// Score matrix, its softmax and the exponentials in between.
 const LIVE_SCORES: u64 = 3;
+
+/// Bytes alive for `count` f32 attention scores computed a chunk of queries at a time.
+fn scores(count: u64) -> u64 {
+    (count * F32).min(SCORE_CHUNK_BYTES as u64) * LIVE_SCORES
+}
 
 impl DidSee {
     /// Peak bytes of `frames` frames of `width` x `height` in one `predict` call, weights not
@@ -31,14 +38,17 @@ impl DidSee {
         // attention (one head over every latent pixel) when the config has it.
         let vae = &self.vae.config;
         let mut vae_peak = 0u64;
-        for (level, &ch) in vae.block_out_channels.iter().enumerate() {
+        let channels = &vae.block_out_channels;
+        for (level, &ch) in channels.iter().enumerate() {
+            // The decoder brings the next level's channels up to this resolution.
+            let ch = channels.get(level + 1).map_or(ch, |&up| up.max(ch));
             let px = (w >> level) * (h >> level);
             vae_peak = vae_peak.max(ch as u64 * px * F32 * LIVE_ACTIVATIONS);
         }
         let factor = vae.downsampling_factor() as u64;
         let latent_px = (w / factor) * (h / factor);
         if vae.mid_block_add_attention.unwrap_or(true) {
-            vae_peak = vae_peak.max(latent_px * latent_px * F32 * LIVE_SCORES);
+            vae_peak = vae_peak.max(scores(latent_px * latent_px));
         }
 
         // UNet on `tasks * n` samples: every level's skip tensors stay alive until the up
@@ -61,11 +71,10 @@ impl DidSee {
                 .get(level)
                 .is_some_and(|t| t.starts_with("CrossAttn"));
             if has_attention {
-                let joint_tokens = tokens * joint;
-                let per_group = joint_tokens * joint_tokens * F32 * LIVE_SCORES;
-                let groups = samples / joint;
+                // Queries are one sample's tokens, keys the tokens of its task group.
                 let h = heads.get(level).copied().unwrap_or(1) as u64;
-                attention = attention.max(per_group * groups * h);
+                let qkv = ch as u64 * tokens * samples * F32 * (3 + joint);
+                attention = attention.max(scores(tokens * tokens * joint * samples * h) + qkv);
             }
         }
         let inputs = n * w * h * F32 * 3 * (2 + tasks);
@@ -85,13 +94,16 @@ mod tests {
     }
 
     #[test]
-    fn the_estimate_grows_with_pixels_and_frames_and_quadratically_with_attention() {
+    fn the_estimate_grows_with_pixels_and_frames_and_stays_bounded_by_attention_chunks() {
         let m = tiny();
         let small = m.estimate_peak_bytes(64, 48, 1);
         assert!(small > 0);
         assert!(m.estimate_peak_bytes(64, 48, 2) > small);
-        // 4x the pixels: attention at 16x, so well over 4x in all.
         let big = m.estimate_peak_bytes(128, 96, 1);
-        assert!(big > 4 * small, "{small} -> {big}");
+        assert!(big > 2 * small, "{small} -> {big}");
+        // The tiny model attends at half resolution; chunked scores keep a 640x480 frame
+        // near linear: 100x the pixels of 64x48 within far less than 100^2 the memory.
+        let large = m.estimate_peak_bytes(640, 480, 1);
+        assert!(large < 200 * small && large < 2 << 30, "{small} -> {large}");
     }
 }
