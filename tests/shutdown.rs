@@ -61,8 +61,10 @@ fn cleaner(stop: Arc<AtomicBool>) -> std::thread::JoinHandle<()> {
 /// Set in the environment of this test binary when it runs as the cleaner process.
 const CLEANER_ENV: &str = "DIDSEE_TEST_RUN_AS_CLEANER";
 
-/// The other process: cleans until killed (a no-op in a normal test run).
+/// The other process: cleans until killed. Not a test of its own: the test below starts this
+/// binary with `--ignored --exact cleaner_process` and the environment variable set.
 #[test]
+#[ignore = "the cleaner process that fifty_clean_stops_with_a_concurrent_cleaner starts"]
 fn cleaner_process() {
     if std::env::var_os(CLEANER_ENV).is_none() {
         return;
@@ -84,7 +86,7 @@ fn fifty_clean_stops_with_a_concurrent_cleaner_leave_no_node() {
     let cleaners = [cleaner(stop.clone()), cleaner(stop.clone())];
     let mut other = std::process::Command::new(std::env::current_exe().expect("test binary"));
     other
-        .args(["--exact", "cleaner_process", "--nocapture"])
+        .args(["--exact", "cleaner_process", "--ignored", "--nocapture"])
         .env(CLEANER_ENV, "1");
     // Killed on drop, also when an assertion below fails.
     let other = Proc::spawn(other);
