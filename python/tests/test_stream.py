@@ -111,3 +111,25 @@ def test_a_camera_that_created_the_events_with_defaults_still_streams():
     finally:
         d.stop()
         del early
+
+
+def test_holding_too_many_completed_frames_is_the_clients_own_error(stream):
+    daemon, topic = stream
+    sub = dc.CompletedSubscriber(topic)
+    held = []
+    with dc.FramePublisher(topic) as camera:
+        with pytest.raises(dc.TooManyAnswersHeld, match="release"):
+            for seq in range(900, 910):
+                camera.publish(*frame_of(seq), depth_scale=0.001, frame_seq=seq)
+                done = sub.next_newest(5.0)
+                if done is not None:
+                    held.append(done)
+        assert len(held) >= 1
+        held.clear()
+        # Released, the subscriber receives again (older buffered frames first, then 950).
+        camera.publish(*frame_of(950), depth_scale=0.001, frame_seq=950)
+        got = []
+        while not got or got[-1] != 950:
+            with sub.next(5.0) as done:
+                check(done, got)
+    sub.close()
