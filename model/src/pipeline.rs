@@ -103,6 +103,14 @@ impl DidSee {
         let unet_config: UNetConfig = src.json("unet/config.json")?;
         let vae_config: VaeConfig = src.json("vae/config.json")?;
         let mut sched_config: SchedulerConfig = src.json("scheduler/scheduler_config.json")?;
+        let sched_keys: serde_json::Value = src.json("scheduler/scheduler_config.json")?;
+        if sched_keys.get("clip_sample").is_none() {
+            // diffusers' default, and so ours; DidSee checkpoints say false.
+            tracing::warn!(
+                file = %src.label("scheduler/scheduler_config.json").display(),
+                "no clip_sample: x0 is clamped to [-1, 1] as diffusers does; add \"clip_sample\": false for a DidSee checkpoint"
+            );
+        }
         if let Some(z) = options.zero_snr {
             sched_config.rescale_betas_zero_snr = z;
         }
