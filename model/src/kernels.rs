@@ -6,6 +6,7 @@
 //! kernels here. They are forward-only: [`crate::layers`] uses them when no gradient is being
 //! recorded and falls back to candle's differentiable ops otherwise.
 
+use multiversion::multiversion;
 use rayon::prelude::*;
 
 /// Geometry of a square-kernel 2-D convolution.
@@ -253,23 +254,31 @@ pub fn softmax_rows(x: &[f32], row_len: usize, scale: f32) -> Vec<f32> {
     let rows_per_task = (4096 / row_len.max(1)).max(1);
     out.par_chunks_mut(rows_per_task * row_len.max(1))
         .zip(x.par_chunks(rows_per_task * row_len.max(1)))
-        .for_each(|(o, xs)| {
-            for (orow, row) in o.chunks_exact_mut(row_len).zip(xs.chunks_exact(row_len)) {
-                let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v * scale));
-                // No running sum in this loop: a float reduction would keep it scalar.
-                for (y, &v) in orow.iter_mut().zip(row) {
-                    *y = exp(v * scale - max);
-                }
-                let inv = 1.0 / sum8(orow);
-                for y in orow.iter_mut() {
-                    *y *= inv;
-                }
-            }
-        });
+        .for_each(|(o, xs)| softmax_block(o, xs, row_len, scale));
     out
 }
 
+/// The rows of one parallel task. Compiled for AVX-512 and AVX2 as well as the baseline and
+/// picked at run time: the exponentials are most of an attention call at 640x480. Every
+/// version computes the same values (no fused multiply-adds are introduced, the sums keep
+/// their order).
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
+fn softmax_block(o: &mut [f32], xs: &[f32], row_len: usize, scale: f32) {
+    for (orow, row) in o.chunks_exact_mut(row_len).zip(xs.chunks_exact(row_len)) {
+        let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v * scale));
+        // No running sum in this loop: a float reduction would keep it scalar.
+        for (y, &v) in orow.iter_mut().zip(row) {
+            *y = exp(v * scale - max);
+        }
+        let inv = 1.0 / sum8(orow);
+        for y in orow.iter_mut() {
+            *y *= inv;
+        }
+    }
+}
+
 /// A sum with eight independent accumulators, so the additions vectorise.
+#[inline(always)]
 fn sum8(xs: &[f32]) -> f32 {
     let mut acc = [0f32; 8];
     let mut chunks = xs.chunks_exact(8);
