@@ -86,57 +86,19 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
     let tasks: Vec<(usize, usize, usize)> = (0..s.batch)
         .flat_map(|b| (0..blocks).flat_map(move |cb| (0..row_blocks).map(move |rb| (b, cb, rb))))
         .collect();
+    let plan = ConvPlan {
+        s,
+        xp: &xp,
+        wb: &wb,
+        bias,
+        ho,
+        wo,
+        hp,
+        wp,
+    };
     let tiles: Vec<Vec<f32>> = tasks
         .par_iter()
-        .map(|&(b, cb, rb)| {
-            let (y0, y1) = (rb * ROW_BLOCK, ((rb + 1) * ROW_BLOCK).min(ho));
-            let mut tile = vec![0f32; CO_BLOCK * (y1 - y0) * wo];
-            let w_blk = &wb[cb * s.cin * kk * CO_BLOCK..(cb + 1) * s.cin * kk * CO_BLOCK];
-            let mut init = [0f32; CO_BLOCK];
-            for (lane, v) in init.iter_mut().enumerate() {
-                let co = cb * CO_BLOCK + lane;
-                if co < s.cout {
-                    *v = bias.map_or(0.0, |bv| bv[co]);
-                }
-            }
-            let x_b = &xp[b * s.cin * hp * wp..(b + 1) * s.cin * hp * wp];
-            for oy in y0..y1 {
-                for x0 in (0..wo).step_by(X_BLOCK) {
-                    let mut acc = [[0f32; X_BLOCK]; CO_BLOCK];
-                    for (lane, a) in acc.iter_mut().enumerate() {
-                        *a = [init[lane]; X_BLOCK];
-                    }
-                    for ci in 0..s.cin {
-                        let plane = &x_b[ci * hp * wp..(ci + 1) * hp * wp];
-                        for ky in 0..k {
-                            let row = &plane[(oy * st + ky) * wp..(oy * st + ky + 1) * wp];
-                            for kx in 0..k {
-                                let wv = &w_blk[((ci * kk) + ky * k + kx) * CO_BLOCK..][..CO_BLOCK];
-                                let mut xv = [0f32; X_BLOCK];
-                                if st == 1 {
-                                    xv.copy_from_slice(&row[x0 + kx..x0 + kx + X_BLOCK]);
-                                } else {
-                                    for (l, v) in xv.iter_mut().enumerate() {
-                                        *v = row[(x0 + l) * st + kx];
-                                    }
-                                }
-                                for (a, &w) in acc.iter_mut().zip(wv) {
-                                    for (al, &xl) in a.iter_mut().zip(&xv) {
-                                        *al += w * xl;
-                                    }
-                                }
-                            }
-                        }
-                    }
-                    let n = X_BLOCK.min(wo - x0);
-                    for (lane, a) in acc.iter().enumerate() {
-                        let at = (lane * (y1 - y0) + (oy - y0)) * wo + x0;
-                        tile[at..at + n].copy_from_slice(&a[..n]);
-                    }
-                }
-            }
-            tile
-        })
+        .map(|&(b, cb, rb)| conv_tile(&plan, b, cb, rb))
         .collect();
     let plane_out = ho * wo;
     let mut out = vec![0f32; s.batch * s.cout * plane_out];
@@ -153,6 +115,78 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
         }
     }
     out
+}
+
+/// What every output tile of one convolution reads.
+struct ConvPlan<'a> {
+    s: ConvShape,
+    /// The zero-padded input.
+    xp: &'a [f32],
+    /// The weights as `[co_block][ci][ky][kx][CO_BLOCK]`.
+    wb: &'a [f32],
+    bias: Option<&'a [f32]>,
+    ho: usize,
+    wo: usize,
+    hp: usize,
+    wp: usize,
+}
+
+/// One parallel task of [`conv2d`]: `CO_BLOCK` output channels of `ROW_BLOCK` rows of sample
+/// `b`. Compiled for AVX-512 and AVX2 as well as the baseline and picked at run time (the
+/// register tile is 8 columns wide); every version computes the same sums in the same order.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
+fn conv_tile<'a>(p: &ConvPlan<'a>, b: usize, cb: usize, rb: usize) -> Vec<f32> {
+    let (s, xp, wb, bias) = (p.s, p.xp, p.wb, p.bias);
+    let (ho, wo, hp, wp) = (p.ho, p.wo, p.hp, p.wp);
+    let (k, st) = (s.kernel, s.stride);
+    let kk = k * k;
+    let (y0, y1) = (rb * ROW_BLOCK, ((rb + 1) * ROW_BLOCK).min(ho));
+    let mut tile = vec![0f32; CO_BLOCK * (y1 - y0) * wo];
+    let w_blk = &wb[cb * s.cin * kk * CO_BLOCK..(cb + 1) * s.cin * kk * CO_BLOCK];
+    let mut init = [0f32; CO_BLOCK];
+    for (lane, v) in init.iter_mut().enumerate() {
+        let co = cb * CO_BLOCK + lane;
+        if co < s.cout {
+            *v = bias.map_or(0.0, |bv| bv[co]);
+        }
+    }
+    let x_b = &xp[b * s.cin * hp * wp..(b + 1) * s.cin * hp * wp];
+    for oy in y0..y1 {
+        for x0 in (0..wo).step_by(X_BLOCK) {
+            let mut acc = [[0f32; X_BLOCK]; CO_BLOCK];
+            for (lane, a) in acc.iter_mut().enumerate() {
+                *a = [init[lane]; X_BLOCK];
+            }
+            for ci in 0..s.cin {
+                let plane = &x_b[ci * hp * wp..(ci + 1) * hp * wp];
+                for ky in 0..k {
+                    let row = &plane[(oy * st + ky) * wp..(oy * st + ky + 1) * wp];
+                    for kx in 0..k {
+                        let wv = &w_blk[((ci * kk) + ky * k + kx) * CO_BLOCK..][..CO_BLOCK];
+                        let mut xv = [0f32; X_BLOCK];
+                        if st == 1 {
+                            xv.copy_from_slice(&row[x0 + kx..x0 + kx + X_BLOCK]);
+                        } else {
+                            for (l, v) in xv.iter_mut().enumerate() {
+                                *v = row[(x0 + l) * st + kx];
+                            }
+                        }
+                        for (a, &w) in acc.iter_mut().zip(wv) {
+                            for (al, &xl) in a.iter_mut().zip(&xv) {
+                                *al += w * xl;
+                            }
+                        }
+                    }
+                }
+            }
+            let n = X_BLOCK.min(wo - x0);
+            for (lane, a) in acc.iter().enumerate() {
+                let at = (lane * (y1 - y0) + (oy - y0)) * wo + x0;
+                tile[at..at + n].copy_from_slice(&a[..n]);
+            }
+        }
+    }
+    tile
 }
 
 /// im2col of a square-kernel convolution: `[B, Cin * k * k (+ 1), Ho * Wo]` (row `(ci, ky,
