@@ -54,6 +54,25 @@ class _Lease:
                 pass
 
 
+def _new_header(loan, request_id: int):
+    """The zeroed `RequestHeader` of a loaned request or sample, with magic, version and id."""
+    h = loan.user_header().contents
+    ctypes.memset(ctypes.addressof(h), 0, ctypes.sizeof(p.RequestHeader))
+    h.magic = p.MAGIC
+    h.protocol_version = p.PROTOCOL_VERSION
+    h.request_id = request_id
+    return h
+
+
+def _delete_ports(owner, names) -> None:
+    """Deletes each iceoryx2 port attribute of `owner` that is still set, once."""
+    for name in names:
+        port = getattr(owner, name, None)
+        if port is not None:
+            port.delete()
+            setattr(owner, name, None)
+
+
 def _intrinsics(K) -> tuple[float, float, float, float]:
     k = np.asarray(K, dtype=np.float64)
     if k.shape == (3, 3):
@@ -382,11 +401,7 @@ class Client:
         request_id = self._next_id
         self._next_id += 1
         request = conn["port"].loan_slice_uninit(payload_len)
-        h = request.user_header().contents
-        ctypes.memset(ctypes.addressof(h), 0, ctypes.sizeof(p.RequestHeader))
-        h.magic = p.MAGIC
-        h.protocol_version = p.PROTOCOL_VERSION
-        h.request_id = request_id
+        h = _new_header(request, request_id)
         h.reply_listener_lo = conn["listener_id"] & 0xFFFF_FFFF_FFFF_FFFF
         h.reply_listener_hi = conn["listener_id"] >> 64
         header_fill(h)

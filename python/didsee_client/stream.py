@@ -14,7 +14,7 @@ import iceoryx2 as iox2
 import numpy as np
 
 from . import protocol as p
-from .client import _completed, _frame_request, _interruptible_wait, _view
+from .client import _completed, _delete_ports, _frame_request, _interruptible_wait, _new_header, _view
 from .errors import DaemonTimeout, DidseeError, TooManyAnswersHeld
 
 _U8_SLICE = iox2.Slice[ctypes.c_uint8]
@@ -108,11 +108,7 @@ class FramePublisher:
             raise ValueError(f"frame_seq: {seq}; must be a positive frame counter")
         self._next_seq = seq + 1
         sample = self._publisher.loan_slice_uninit(total)
-        h = sample.user_header().contents
-        ctypes.memset(ctypes.addressof(h), 0, ctypes.sizeof(p.RequestHeader))
-        h.magic = p.MAGIC
-        h.protocol_version = p.PROTOCOL_VERSION
-        h.request_id = seq
+        h = _new_header(sample, seq)
         fill(h)
         h.frame_seq = seq
         write(_view(sample.payload_ptr, total))
@@ -121,11 +117,7 @@ class FramePublisher:
         return seq
 
     def close(self) -> None:
-        for port in ("_ready", "_publisher"):
-            obj = getattr(self, port, None)
-            if obj is not None:
-                obj.delete()
-                setattr(self, port, None)
+        _delete_ports(self, ("_ready", "_publisher"))
 
     def __enter__(self) -> "FramePublisher":
         return self
@@ -206,11 +198,7 @@ class CompletedSubscriber:
         return done
 
     def close(self) -> None:
-        for port in ("_listener", "_subscriber"):
-            obj = getattr(self, port, None)
-            if obj is not None:
-                obj.delete()
-                setattr(self, port, None)
+        _delete_ports(self, ("_listener", "_subscriber"))
 
     def __enter__(self) -> "CompletedSubscriber":
         return self
