@@ -32,6 +32,17 @@ fn frame<'a>(width: usize, height: usize, rgb: &'a [u8], depth: &'a [f32]) -> Fr
     }
 }
 
+/// A fixture's colour image, stored as f32 values of u8.
+fn rgb_u8(t: &Tensor) -> Vec<u8> {
+    t.flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+        .iter()
+        .map(|&v| v as u8)
+        .collect()
+}
+
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
     assert_eq!(a.dims(), b.dims(), "shapes");
     (a - b)
@@ -132,14 +143,7 @@ fn single_step_pipeline_matches_diffusers() {
         &LoadOptions::default(),
     )
     .unwrap();
-    let rgb: Vec<u8> = r["rgb"]
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap()
-        .iter()
-        .map(|&v| v as u8)
-        .collect();
+    let rgb = rgb_u8(&r["rgb"]);
     let depth: Vec<f32> = r["depth_m"].flatten_all().unwrap().to_vec1().unwrap();
     let (h, w) = (23, 19);
     let frame = frame(w, h, &rgb, &depth);
@@ -572,15 +576,7 @@ fn a_scheduler_without_clip_sample_clamps_x0_as_diffusers_does() {
     let z_depth = Tensor::randn(0f32, 3.0, (1, 4, 8, 8), &Device::Cpu).unwrap();
     let free = stock.denoise(&z_rgb, &z_depth).unwrap();
     let clamped = clipping.denoise(&z_rgb, &z_depth).unwrap();
-    let largest = free
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let largest = max_abs_diff(&free, &free.zeros_like().unwrap());
     assert!(
         largest > 1.0,
         "the test needs x0 outside [-1, 1]: {largest}"
@@ -602,14 +598,7 @@ fn diffusers_reads_the_embedded_folder_as_this_loader_does() {
     )
     .unwrap();
     let (h, w) = r["depth_m"].dims2().unwrap();
-    let rgb: Vec<u8> = r["rgb"]
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap()
-        .iter()
-        .map(|&v| v as u8)
-        .collect();
+    let rgb = rgb_u8(&r["rgb"]);
     let depth: Vec<f32> = r["depth_m"].flatten_all().unwrap().to_vec1().unwrap();
     let range: Vec<f32> = r["range_m"].to_vec1().unwrap();
     let input = FrameInput {
