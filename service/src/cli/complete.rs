@@ -58,6 +58,21 @@ fn parse_floats<const N: usize>(flag: &str, s: &str) -> Result<[f32; N]> {
     })
 }
 
+/// A `--range` value: a preset's name or "MIN,MAX" metres.
+pub(crate) enum RangeArg {
+    Preset(DepthRangePreset),
+    Metres(DepthRange),
+}
+
+pub(crate) fn parse_range(s: &str) -> Result<RangeArg> {
+    if let Some(p) = DepthRangePreset::from_name(s) {
+        return Ok(RangeArg::Preset(p));
+    }
+    let [lo, hi] = parse_floats::<2>("--range", s)?;
+    let r = DepthRange::new(lo, hi).map_err(|e| anyhow::anyhow!("--range: {e}"))?;
+    Ok(RangeArg::Metres(r))
+}
+
 pub fn run(a: CompleteArgs) -> Result<()> {
     let (w, h, rgb) = rgb8(&a.rgb).context("--rgb")?;
     let (dw, dh, depth) = depth_file(&a.depth).context("--depth")?;
@@ -76,14 +91,9 @@ pub fn run(a: CompleteArgs) -> Result<()> {
         frame = frame.with_intrinsics(fx, fy, cx, cy).with_points();
     }
     if let Some(r) = &a.range {
-        frame = match DepthRangePreset::from_name(r) {
-            Some(p) => frame.with_preset(p),
-            None => {
-                let [lo, hi] = parse_floats::<2>("--range", r)?;
-                frame.with_range_m(
-                    DepthRange::new(lo, hi).map_err(|e| anyhow::anyhow!("--range: {e}"))?,
-                )
-            }
+        frame = match parse_range(r)? {
+            RangeArg::Preset(p) => frame.with_preset(p),
+            RangeArg::Metres(r) => frame.with_range_m(r),
         };
     }
     if a.semantic {

@@ -254,8 +254,13 @@ pub fn write_examples(out: &std::path::Path) -> Result<()> {
         height: 120,
     };
     didsee_lab::synth::generate(&synthetic, &out.join("synthetic"), 1, &|_| {})?;
+    // A ROS 2 recording of the same kind of frames, for `didsee bag`.
+    let ros2 = out.join("ros2");
+    std::fs::create_dir_all(&ros2).with_context(|| ros2.display().to_string())?;
+    didsee_lab::ros2::example::write(&ros2.join("tabletop.mcap"), 8, 320, 240, 2)?;
     println!(
-        "wrote {}/{{transcg,clearpose,dreds,std,synthetic}}: try `didsee eval --dataset transcg --root {}/transcg --backend fill --out eval-out`",
+        "wrote {}/{{transcg,clearpose,dreds,std,synthetic,ros2}}: try `didsee eval --dataset transcg --root {}/transcg --backend fill --out eval-out` or `didsee bag {}/ros2/tabletop.mcap --backend fill --out completed.mcap`",
+        out.display(),
         out.display(),
         out.display()
     );

@@ -1,5 +1,6 @@
 //! Command-line surface: one module per subcommand.
 
+mod bag;
 mod bench;
 mod complete;
 mod daemon_child;
@@ -36,6 +37,10 @@ enum Command {
     Serve(serve::ServeArgs),
     /// Complete one RGB-D frame through a running daemon and write the results.
     Complete(complete::CompleteArgs),
+    /// Complete the depth of a ROS 2 MCAP recording: every message copied, plus the completed
+    /// depth (32FC1), a point cloud and, with --semantic, the class image per colour / depth
+    /// pair (docs/ros2.md).
+    Bag(Box<bag::BagArgs>),
     /// Show whether a daemon is up, its backend, clients and counters.
     Status {
         /// iceoryx2 service name of the daemon.
@@ -46,9 +51,10 @@ enum Command {
     /// write reports.
     Eval(Box<eval::EvalArgs>),
     /// Write tiny example datasets in the exact TransCG, ClearPose, DREDS and STD layouts and
-    /// this project's synthetic one (for trying `didsee eval` without the real data).
+    /// this project's synthetic one, and a ROS 2 recording (for trying `didsee eval` and
+    /// `didsee bag` without the real data).
     EvalExamples {
-        /// Output folder (gets transcg/, clearpose/, dreds/, std/, synthetic/).
+        /// Output folder (gets transcg/, clearpose/, dreds/, std/, synthetic/, ros2/).
         #[arg(long)]
         out: PathBuf,
     },
@@ -88,6 +94,7 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Serve(a) => serve::run(a),
         Command::Complete(a) => complete::run(a),
+        Command::Bag(a) => bag::run(*a),
         Command::Status { service } => status::run(&service),
         Command::Eval(a) => eval::run(*a),
         Command::InitFromSd2(a) => init::run(a),
