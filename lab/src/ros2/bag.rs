@@ -9,6 +9,7 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{sync_channel, SyncSender};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use mcap::{Compression, WriteOptions};
@@ -162,7 +163,7 @@ impl BagSummary {
 /// A frame waiting for its partner: its message bytes and when it was logged.
 struct Waiting {
     log_time: u64,
-    data: Vec<u8>,
+    data: Arc<Vec<u8>>,
 }
 
 /// Frames in flight between the reading side and the writer: bounds memory.
@@ -207,6 +208,9 @@ pub fn run(o: &BagOptions, completer: &mut Completer) -> Result<BagSummary, LabE
         .profile("ros2")
         .library(concat!("didsee ", env!("CARGO_PKG_VERSION")))
         .compression(o.compression)
+        // Each chunk carries its own CRC; a second one over the whole data section would
+        // read every byte again.
+        .calculate_data_section_crc(false)
         .create(BufWriter::with_capacity(8 << 20, file))
         .map_err(wfail)?;
     let mut run = Run {
@@ -313,13 +317,14 @@ impl Run<'_> {
                         self.camera_info = Some(info);
                     }
                 }
+                let data = Arc::new(m.data.into_owned());
                 let frame = if is_colour || is_depth {
-                    match msgs::decode::<Header>(&m.data) {
+                    match msgs::decode::<Header>(&data) {
                         Ok(h) => Some((
                             h.stamp.as_nanos(),
                             Waiting {
                                 log_time: m.log_time,
-                                data: m.data.to_vec(),
+                                data: Arc::clone(&data),
                             },
                         )),
                         Err(e) => {
@@ -330,7 +335,15 @@ impl Run<'_> {
                 } else {
                     None
                 };
-                if tx.send(Out::Copy { file, message: m }).is_err() {
+                let copy = Out::Copy {
+                    file,
+                    channel: Arc::clone(&m.channel),
+                    sequence: m.sequence,
+                    log_time: m.log_time,
+                    publish_time: m.publish_time,
+                    data,
+                };
+                if tx.send(copy).is_err() {
                     return Ok(());
                 }
                 let Some((stamp, waiting)) = frame else {

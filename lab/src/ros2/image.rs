@@ -5,7 +5,7 @@ use std::borrow::Cow;
 
 use didsee_proto::Intrinsics;
 
-use super::msgs::{CameraInfo, Header, Image, PointCloud2, PointField};
+use super::msgs::{self, CameraInfo, CdrError, Header, Image, PointCloud2, PointField};
 
 /// Colour encodings a frame may have.
 pub const COLOUR_ENCODINGS: &str = "rgb8, bgr8";
@@ -182,21 +182,27 @@ pub fn depth_frame(img: &Image<'_>) -> Result<DepthFrame, String> {
     })
 }
 
-/// The completed depth as a `32FC1` image in metres (NaN = no depth), little endian.
-pub fn depth_image(header: &Header, width: u32, height: u32, depth_m: &[f32]) -> Image<'static> {
-    let mut data = Vec::with_capacity(depth_m.len() * 4);
-    for z in depth_m {
-        data.extend_from_slice(&z.to_le_bytes());
-    }
-    Image {
+/// The completed depth as an encoded `32FC1` Image in metres (NaN = no depth), little endian.
+pub fn depth_image(
+    header: &Header,
+    width: u32,
+    height: u32,
+    depth_m: &[f32],
+) -> Result<Vec<u8>, CdrError> {
+    let img = Image {
         header: header.clone(),
         height,
         width,
         encoding: "32FC1".into(),
         is_bigendian: 0,
         step: width * 4,
-        data: Cow::Owned(data),
-    }
+        data: Cow::Borrowed(&[]),
+    };
+    msgs::encode_with_bytes(&img, 0, depth_m.len() * 4, |out| {
+        for (z, o) in depth_m.iter().zip(out.chunks_exact_mut(4)) {
+            o.copy_from_slice(&z.to_le_bytes());
+        }
+    })
 }
 
 /// The class map as a `mono8` image (0 background, 1 diffuse, 2 transparent, 3 specular).
@@ -225,8 +231,8 @@ pub fn intrinsics(info: &CameraInfo, width: u32, height: u32) -> Option<Intrinsi
     Some(native.scaled(from, (width as usize, height as usize)))
 }
 
-/// An organised `PointCloud2` in the depth image's optical frame (x right, y down, z
-/// forward, REP 103): fields x, y, z as float32 and, with `rgb`, the colour packed as PCL
+/// An encoded organised `PointCloud2` in the depth image's optical frame (x right, y down,
+/// z forward, REP 103): fields x, y, z as float32 and, with `rgb`, the colour packed as PCL
 /// does (a float32 holding 0x00RRGGBB). NaN points where the depth has none.
 pub fn point_cloud(
     header: &Header,
@@ -235,7 +241,7 @@ pub fn point_cloud(
     depth_m: &[f32],
     k: Intrinsics,
     rgb: Option<(&[u8], bool)>,
-) -> PointCloud2<'static> {
+) -> Result<Vec<u8>, CdrError> {
     let point_step: u32 = if rgb.is_some() { 16 } else { 12 };
     let field = |name: &str, offset| PointField {
         name: name.into(),
@@ -247,31 +253,7 @@ pub fn point_cloud(
     if rgb.is_some() {
         fields.push(field("rgb", 12));
     }
-    let mut data = Vec::with_capacity(depth_m.len() * point_step as usize);
-    let mut dense = true;
-    let w = width as usize;
-    for (i, &z) in depth_m.iter().enumerate() {
-        let p = if z.is_finite() {
-            k.back_project((i % w) as f32, (i / w) as f32, z)
-        } else {
-            dense = false;
-            [f32::NAN; 3]
-        };
-        for c in p {
-            data.extend_from_slice(&c.to_le_bytes());
-        }
-        if let Some((bytes, bgr)) = rgb {
-            let px = &bytes[3 * i..3 * i + 3];
-            let (r, g, b) = if bgr {
-                (px[2], px[1], px[0])
-            } else {
-                (px[0], px[1], px[2])
-            };
-            let packed = (u32::from(r) << 16) | (u32::from(g) << 8) | u32::from(b);
-            data.extend_from_slice(&packed.to_le_bytes());
-        }
-    }
-    PointCloud2 {
+    let cloud = PointCloud2 {
         header: header.clone(),
         height,
         width,
@@ -279,9 +261,42 @@ pub fn point_cloud(
         is_bigendian: false,
         point_step,
         row_step: point_step * width,
-        data: Cow::Owned(data),
-        is_dense: dense,
-    }
+        data: Cow::Borrowed(&[]),
+        is_dense: depth_m.iter().all(|z| z.is_finite()),
+    };
+    let (w, step) = (width as usize, point_step as usize);
+    // After `data` comes `is_dense`, one byte.
+    msgs::encode_with_bytes(&cloud, 1, depth_m.len() * step, |out| {
+        // Row by row, with each column's and row's ray slope computed once: no division per
+        // point (x may differ from `Intrinsics::back_project` in the last bit).
+        let slope_x: Vec<f32> = (0..w).map(|u| (u as f32 - k.cx) / k.fx).collect();
+        let rows = depth_m.chunks_exact(w).zip(out.chunks_exact_mut(w * step));
+        for (v, (zs, ps)) in rows.enumerate() {
+            let slope_y = (v as f32 - k.cy) / k.fy;
+            let colour = rgb.map(|(bytes, bgr)| (&bytes[3 * w * v..3 * w * (v + 1)], bgr));
+            let points = zs.iter().zip(&slope_x).zip(ps.chunks_exact_mut(step));
+            for (u, ((&z, &sx), p)) in points.enumerate() {
+                let xyz = if z.is_finite() {
+                    [sx * z, slope_y * z, z]
+                } else {
+                    [f32::NAN; 3]
+                };
+                p[0..4].copy_from_slice(&xyz[0].to_le_bytes());
+                p[4..8].copy_from_slice(&xyz[1].to_le_bytes());
+                p[8..12].copy_from_slice(&xyz[2].to_le_bytes());
+                if let Some((row, bgr)) = colour {
+                    let px = &row[3 * u..3 * u + 3];
+                    let (r, g, b) = if bgr {
+                        (px[2], px[1], px[0])
+                    } else {
+                        (px[0], px[1], px[2])
+                    };
+                    let packed = (u32::from(r) << 16) | (u32::from(g) << 8) | u32::from(b);
+                    p[12..16].copy_from_slice(&packed.to_le_bytes());
+                }
+            }
+        }
+    })
 }
 
 #[cfg(test)]
@@ -363,12 +378,17 @@ mod tests {
             cy: 0.0,
         };
         let rgb = [10, 20, 30, 40, 50, 60];
-        let c = point_cloud(&header, 2, 1, &[1.0, f32::NAN], k, Some((&rgb, true)));
+        let bytes = point_cloud(&header, 2, 1, &[1.0, f32::NAN], k, Some((&rgb, true))).unwrap();
+        let c: PointCloud2 = msgs::decode(&bytes).unwrap();
         assert_eq!((c.point_step, c.row_step, c.is_dense), (16, 32, false));
         let f = |o: usize| f32::from_le_bytes(c.data[o..o + 4].try_into().unwrap());
         assert_eq!((f(0), f(4), f(8)), (0.0, 0.0, 1.0));
         let packed = u32::from_le_bytes(c.data[12..16].try_into().unwrap());
         assert_eq!(packed, 0x1E140A, "bgr8 10,20,30 is r 30 g 20 b 10");
         assert!(f(16).is_nan());
+        let depth = depth_image(&header, 2, 1, &[0.5, f32::NAN]).unwrap();
+        let d: Image = msgs::decode(&depth).unwrap();
+        assert_eq!((d.encoding.as_str(), d.step), ("32FC1", 8));
+        assert_eq!(&d.data[..4], &0.5f32.to_le_bytes());
     }
 }

@@ -141,6 +141,32 @@ pub fn encode<T: Serialize>(msg: &T, size_hint: usize) -> Result<Vec<u8>, CdrErr
     Ok(out)
 }
 
+/// Encodes `msg`, whose last byte-sequence field is empty and followed by `after` bytes of
+/// fields, with `len` bytes written by `fill` in that field: large images and clouds are
+/// written once, in place, instead of built and then copied.
+pub fn encode_with_bytes<T: Serialize>(
+    msg: &T,
+    after: usize,
+    len: usize,
+    fill: impl FnOnce(&mut [u8]),
+) -> Result<Vec<u8>, CdrError> {
+    let mut bytes = encode(msg, len)?;
+    let at = bytes
+        .len()
+        .checked_sub(after + 4)
+        .filter(|&at| bytes[at..at + 4] == [0; 4])
+        .ok_or_else(|| CdrError::Fields("the byte sequence to fill is not empty".into()))?;
+    let len32 = u32::try_from(len)
+        .map_err(|_| CdrError::Fields(format!("{len} bytes do not fit a CDR sequence")))?;
+    let tail = bytes.split_off(at + 4);
+    bytes[at..at + 4].copy_from_slice(&len32.to_le_bytes());
+    let start = bytes.len();
+    bytes.resize(start + len, 0);
+    fill(&mut bytes[start..]);
+    bytes.extend_from_slice(&tail);
+    Ok(bytes)
+}
+
 /// Schema names as MCAP's `ros2msg` encoding names them.
 pub const IMAGE: &str = "sensor_msgs/msg/Image";
 pub const CAMERA_INFO: &str = "sensor_msgs/msg/CameraInfo";

@@ -6,6 +6,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::BufWriter;
 use std::sync::mpsc::Receiver;
+use std::sync::Arc;
 
 use didsee_proto::Intrinsics;
 use mcap::records::MessageHeader;
@@ -19,10 +20,15 @@ pub(crate) type McapWriter = Writer<BufWriter<File>>;
 
 /// What the reading side hands the writer, in output order.
 pub(crate) enum Out {
-    /// An input message of file `file`, copied unchanged.
+    /// An input message of file `file`, copied unchanged (its bytes shared with the
+    /// pairing side, not copied).
     Copy {
         file: usize,
-        message: mcap::Message<'static>,
+        channel: Arc<mcap::Channel<'static>>,
+        sequence: u32,
+        log_time: u64,
+        publish_time: u64,
+        data: Arc<Vec<u8>>,
     },
     /// One completed frame.
     Frame(Box<CompletedFrame>),
@@ -114,23 +120,28 @@ impl Channels {
 
     fn frame(&mut self, w: &mut McapWriter, f: &CompletedFrame) -> McapResult<()> {
         let (wd, ht) = (f.width, f.height);
-        let img = image::depth_image(&f.header, wd, ht, &f.depth_m);
-        self.put(w, self.completed, f.time, &encode(&img, img.data.len())?)?;
+        let depth = image::depth_image(&f.header, wd, ht, &f.depth_m).map_err(cdr)?;
+        self.put(w, self.completed, f.time, &depth)?;
         if let (Some(id), Some(classes)) = (self.classes, &f.class_map) {
             let img = image::class_image(&f.header, wd, ht, classes);
-            self.put(w, id, f.time, &encode(&img, img.data.len())?)?;
+            self.put(
+                w,
+                id,
+                f.time,
+                &msgs::encode(&img, img.data.len()).map_err(cdr)?,
+            )?;
         }
         if let (Some(id), Some((k, colour, bgr))) = (self.points, &f.cloud) {
             let rgb = Some((colour.as_slice(), *bgr));
-            let cloud = image::point_cloud(&f.header, wd, ht, &f.depth_m, *k, rgb);
-            self.put(w, id, f.time, &encode(&cloud, cloud.data.len())?)?;
+            let cloud = image::point_cloud(&f.header, wd, ht, &f.depth_m, *k, rgb).map_err(cdr)?;
+            self.put(w, id, f.time, &cloud)?;
         }
         Ok(())
     }
 }
 
-fn encode<T: serde::Serialize>(msg: &T, size_hint: usize) -> McapResult<Vec<u8>> {
-    msgs::encode(msg, size_hint).map_err(|e| std::io::Error::other(e.to_string()).into())
+fn cdr(e: msgs::CdrError) -> mcap::McapError {
+    std::io::Error::other(e.to_string()).into()
 }
 
 /// Writes everything `rx` brings until the sender hangs up, then finishes the file.
@@ -143,15 +154,22 @@ pub(crate) fn write_all(
     let mut ch = Channels::add(&mut w, topics, image_schema)?;
     for out in rx {
         match out {
-            Out::Copy { file, message } => {
-                let id = ch.copied_channel(&mut w, file, &message.channel)?;
+            Out::Copy {
+                file,
+                channel,
+                sequence,
+                log_time,
+                publish_time,
+                data,
+            } => {
+                let id = ch.copied_channel(&mut w, file, &channel)?;
                 let header = MessageHeader {
                     channel_id: id,
-                    sequence: message.sequence,
-                    log_time: message.log_time,
-                    publish_time: message.publish_time,
+                    sequence,
+                    log_time,
+                    publish_time,
                 };
-                w.write_to_known_channel(&header, &message.data)?;
+                w.write_to_known_channel(&header, &data)?;
             }
             Out::Frame(f) => ch.frame(&mut w, &f)?,
         }
