@@ -62,6 +62,7 @@ impl ModelBackend {
         let options = LoadOptions {
             steps: spec.steps,
             zero_snr,
+            ..Default::default()
         };
         let t = Instant::now();
         let device = device(spec.device.as_deref())?;

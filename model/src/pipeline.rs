@@ -72,6 +72,10 @@ pub struct LoadOptions {
     pub steps: Option<usize>,
     /// Force the zero-terminal-SNR rescale on or off (default: the scheduler config's value).
     pub zero_snr: Option<bool>,
+    /// Without the semantic enhancer: no task switcher (a checkpoint's class embedding is
+    /// left out) and per-sample self-attention, the depth task only (the ablation's rows
+    /// before "+ semantic enhancer").
+    pub depth_only: bool,
 }
 
 pub struct DidSee {
@@ -100,7 +104,7 @@ impl DidSee {
         options: &LoadOptions,
         trainable_unet: Option<&VarMap>,
     ) -> Result<Self> {
-        let unet_config: UNetConfig = src.json("unet/config.json")?;
+        let mut unet_config: UNetConfig = src.json("unet/config.json")?;
         let vae_config: VaeConfig = src.json("vae/config.json")?;
         let mut sched_config: SchedulerConfig = src.json("scheduler/scheduler_config.json")?;
         let sched_keys: serde_json::Value = src.json("scheduler/scheduler_config.json")?;
@@ -115,11 +119,17 @@ impl DidSee {
             sched_config.rescale_betas_zero_snr = z;
         }
         let didsee_path = src.label("didsee.json");
-        let config: DidSeeConfig = if src.exists("didsee.json") {
+        let mut config: DidSeeConfig = if src.exists("didsee.json") {
             src.json("didsee.json")?
         } else {
             DidSeeConfig::default()
         };
+        if options.depth_only {
+            unet_config.class_embed_type = None;
+            unet_config.projection_class_embeddings_input_dim = None;
+            config.task_switcher = false;
+            config.cross_task_attention = false;
+        }
         if config.palette.is_empty() || config.palette.len() > 256 {
             return Err(ModelError::File {
                 path: didsee_path,
@@ -154,7 +164,10 @@ impl DidSee {
             SelfAttentionMode::PerSample
         };
         let unet_file = src.weights_file("unet")?;
-        let unet_tensors = src.tensors(&unet_file, device)?;
+        let mut unet_tensors = src.tensors(&unet_file, device)?;
+        if options.depth_only {
+            unet_tensors.retain(|name, _| !name.starts_with("class_embedding."));
+        }
         let unet = match trainable_unet {
             None => UNet::new(
                 VarBuilder::from_tensors(unet_tensors, DType::F32, device),
@@ -210,6 +223,11 @@ impl DidSee {
         )?;
         model.vae_weights = vae_tensors;
         Ok(model)
+    }
+
+    /// The empty-prompt embedding for a batch of `n`: the cross-attention context.
+    pub fn context(&self, n: usize) -> Result<Tensor> {
+        Ok(self.embedding.repeat((n, 1, 1))?)
     }
 
     /// Assembles a model from loaded parts (random-weight benchmarks, training).

@@ -537,6 +537,7 @@ fn multi_step_ddim_runs_and_differs_from_single_step() {
         &LoadOptions {
             steps: Some(4),
             zero_snr: Some(false),
+            ..Default::default()
         },
     )
     .unwrap();

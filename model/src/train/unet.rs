@@ -2,6 +2,9 @@
 //! terminal SNR), decoded through the frozen VAE, L1 on valid ground-truth depth plus a
 //! weighted L1 on the semantic palette image. Only the UNet's weights are `Var`s.
 //!
+//! [`UNetTrainer::diffusion_losses`] is the ablation's baseline instead: standard
+//! multi-step diffusion training (a random timestep, v-prediction, MSE in latent space).
+//!
 //! One optional term goes beyond the paper: the per-image RMSE of depth on transparent and
 //! specular pixels ([`UNetTrainer::object_rmse_weight`], 0 by default). L1 pulls a prediction
 //! to the median of what the model cannot tell apart (on a transparent object: the object or
@@ -9,10 +12,10 @@
 
 use std::path::Path;
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 
-use crate::error::Result;
+use crate::error::{ModelError, Result};
 use crate::folder::ModelSource;
 use crate::pipeline::{DidSee, LoadOptions};
 use crate::train::{masked_l1, masked_rmse_per_image};
@@ -58,8 +61,13 @@ pub struct UNetTrainer {
 
 impl UNetTrainer {
     pub fn load(src: ModelSource<'_>, device: &Device) -> Result<Self> {
+        Self::load_with(src, device, &LoadOptions::default())
+    }
+
+    /// With the ablation's overrides: the schedule (`zero_snr`) and `depth_only`.
+    pub fn load_with(src: ModelSource<'_>, device: &Device, options: &LoadOptions) -> Result<Self> {
         let varmap = VarMap::new();
-        let model = DidSee::load_from(src, device, &LoadOptions::default(), Some(&varmap))?;
+        let model = DidSee::load_from(src, device, options, Some(&varmap))?;
         Ok(Self {
             model,
             varmap,
@@ -106,6 +114,79 @@ impl UNetTrainer {
         })
     }
 
+    /// The baseline objective of the ablation (standard diffusion training, Marigold-style):
+    /// the ground-truth depth latent noised to `timesteps[i]` with `noise` (the latents'
+    /// shape, asked of `noise_for`), the rgb and sensor-depth latents as conditions, and the
+    /// mean squared error of the predicted v in latent space. Depth task only: a model with
+    /// the semantic enhancer is refused (load it with `depth_only`).
+    pub fn diffusion_losses(
+        &self,
+        batch: &DepthBatch,
+        timesteps: &[usize],
+        noise_for: &mut dyn FnMut(&[usize]) -> Result<Tensor>,
+    ) -> Result<StepLosses> {
+        let n = batch.rgb.dim(0)?;
+        if self.model.tasks() != 1 {
+            return Err(ModelError::Invalid(
+                "--objective diffusion trains the depth task only: add --no-semantic".into(),
+            ));
+        }
+        if timesteps.len() != n {
+            return Err(ModelError::Invalid(format!(
+                "{} timesteps for a batch of {n}",
+                timesteps.len()
+            )));
+        }
+        let max_t = self.model.schedule.num_train_timesteps();
+        if let Some(&t) = timesteps.iter().find(|&&t| t >= max_t) {
+            return Err(ModelError::Invalid(format!(
+                "timestep {t} is not in 0..{max_t}"
+            )));
+        }
+        // Where the ground truth is invalid, the target is the hole-filled sensor depth (the
+        // latent needs some value there; the depth L1 of the other objective ignores it).
+        let valid = batch.depth_valid.gt(0.0)?.to_dtype(DType::F32)?;
+        let filled = batch.depth_in.narrow(1, 0, 1)?;
+        let target = ((&batch.depth_gt * &valid)? + (filled * (1.0 - &valid)?)?)?;
+        let images = Tensor::cat(
+            &[&batch.rgb, &batch.depth_in, &target.repeat((1, 3, 1, 1))?],
+            0,
+        )?;
+        let (images, _) = self.model.pad_frames(&images)?;
+        let latents = self.model.encode(&images)?.detach();
+        let (z_rgb, z_depth, z_gt) = (
+            latents.narrow(0, 0, n)?,
+            latents.narrow(0, n, n)?,
+            latents.narrow(0, 2 * n, n)?,
+        );
+        let eps = noise_for(z_gt.dims())?;
+        let coef: Vec<(f32, f32)> = timesteps
+            .iter()
+            .map(|&t| {
+                let (a, b) = self.model.schedule.coefficients(t);
+                (a as f32, b as f32)
+            })
+            .collect();
+        let dev = z_gt.device();
+        let a = Tensor::from_vec(coef.iter().map(|c| c.0).collect(), (n, 1, 1, 1), dev)?;
+        let b = Tensor::from_vec(coef.iter().map(|c| c.1).collect(), (n, 1, 1, 1), dev)?;
+        let z_t = (z_gt.broadcast_mul(&a)? + eps.broadcast_mul(&b)?)?;
+        let v_target = (eps.broadcast_mul(&a)? - z_gt.broadcast_mul(&b)?)?;
+        let input = Tensor::cat(&[&z_rgb, &z_depth, &z_t], 1)?;
+        let tt = Tensor::from_vec(timesteps.iter().map(|&t| t as f32).collect(), n, dev)?;
+        let v = self
+            .model
+            .unet
+            .forward(&input, &tt, None, &self.model.context(n)?)?;
+        let total = (v - v_target)?.sqr()?.mean_all()?;
+        Ok(StepLosses {
+            depth: total.to_scalar::<f32>()?,
+            total,
+            semantic: 0.0,
+            object_rmse: 0.0,
+        })
+    }
+
     /// The UNet weights under diffusers' names, loadable as `unet/diffusion_pytorch_model.safetensors`.
     pub fn save_unet(&self, path: &Path) -> Result<()> {
         self.varmap.save(path)?;
@@ -118,7 +199,6 @@ mod tests {
     use super::*;
     use crate::train::named_vars;
     use crate::train::optim::{AdamW, AdamWConfig};
-    use candle_core::DType;
 
     fn tiny() -> std::path::PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/tiny-didsee")
@@ -208,6 +288,86 @@ mod tests {
             "{p} + 2 x {} != {w}",
             with.object_rmse
         );
+    }
+
+    fn depth_only(dir: &Path) -> UNetTrainer {
+        let options = LoadOptions {
+            depth_only: true,
+            ..Default::default()
+        };
+        UNetTrainer::load_with(ModelSource::Dir(dir), &Device::Cpu, &options).unwrap()
+    }
+
+    /// Deterministic noise of any shape.
+    fn noise(dims: &[usize]) -> Result<Tensor> {
+        let n: usize = dims.iter().product();
+        let v: Vec<f32> = (0..n)
+            .map(|i| ((i * 7919) % 997) as f32 / 498.0 - 1.0)
+            .collect();
+        Ok(Tensor::from_vec(v, dims, &Device::Cpu)?)
+    }
+
+    #[test]
+    fn depth_only_drops_the_task_switcher() {
+        let t = depth_only(&tiny());
+        assert_eq!(t.model.tasks(), 1);
+        let names: Vec<String> = named_vars(&t.varmap)
+            .unwrap()
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect();
+        assert!(names.iter().all(|n| !n.starts_with("class_embedding")));
+        let full = UNetTrainer::load(ModelSource::Dir(&tiny()), &Device::Cpu).unwrap();
+        let e = full
+            .diffusion_losses(&batch(&Device::Cpu), &[10, 900], &mut noise)
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("--no-semantic"), "{e}");
+    }
+
+    #[test]
+    fn the_diffusion_objective_reaches_every_parameter_and_overfits() {
+        let dev = Device::Cpu;
+        let t = depth_only(&tiny());
+        let vars = named_vars(&t.varmap).unwrap();
+        let b = batch(&dev);
+        let steps = [37, 801];
+        let first = t.diffusion_losses(&b, &steps, &mut noise).unwrap();
+        let grads = first.total.backward().unwrap();
+        let bad: Vec<&String> = vars
+            .iter()
+            .filter(|(_, v)| {
+                grads.get(v.as_tensor()).is_none_or(|g| {
+                    let s: f32 = g.abs().unwrap().sum_all().unwrap().to_scalar().unwrap();
+                    s == 0.0 || !s.is_finite()
+                })
+            })
+            .map(|(n, _)| n)
+            .collect();
+        assert!(
+            bad.is_empty(),
+            "{} of {} without gradient: {bad:?}",
+            bad.len(),
+            vars.len()
+        );
+        let cfg = AdamWConfig {
+            lr: 2e-3,
+            ..Default::default()
+        };
+        let mut opt = AdamW::new(vars, cfg).unwrap();
+        opt.update(&grads).unwrap();
+        let mut last = first.depth;
+        for _ in 0..30 {
+            let l = t.diffusion_losses(&b, &steps, &mut noise).unwrap();
+            last = l.depth;
+            opt.update(&l.total.backward().unwrap()).unwrap();
+        }
+        assert!(last < 0.5 * first.depth, "v MSE {} -> {last}", first.depth);
+        let e = t
+            .diffusion_losses(&b, &[1, 1000], &mut noise)
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("1000"), "{e}");
     }
 
     #[test]
