@@ -245,4 +245,66 @@ fn synth_train_vae_init_train_and_resume_make_a_servable_model() {
         err.contains("--object-rmse-weight") && err.contains("0 or more"),
         "{err}"
     );
+
+    // The ablation's baseline: diffusion training without the semantic enhancer, on the
+    // original schedule; the checkpoints say so and load as such.
+    let diffusion_run = t.join("diffusion-run");
+    let diffusion = |extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "--data",
+            p(&data),
+            "--init",
+            p(&init),
+            "--out",
+            p(&diffusion_run),
+            "--steps",
+            "2",
+            "--batch",
+            "2",
+            "--crop",
+            "64x64",
+            "--lr",
+            "1e-3",
+            "--objective",
+            "diffusion",
+        ];
+        args.extend(extra);
+        didsee(&args)
+    };
+    let o = diffusion(&[]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--no-semantic"), "{err}");
+    let o = diffusion(&["--no-semantic", "--schedule", "original"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for e in log_lines(&diffusion_run) {
+        assert!(
+            e["v_mse"]
+                .as_f64()
+                .is_some_and(|v| v.is_finite() && v > 0.0),
+            "{e}"
+        );
+    }
+    let model = diffusion_run.join("model");
+    let json = |f: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(model.join(f)).unwrap()).unwrap()
+    };
+    assert_eq!(json("didsee.json")["task_switcher"], false);
+    assert_eq!(json("didsee.json")["cross_task_attention"], false);
+    assert!(json("unet/config.json")["class_embed_type"].is_null());
+    assert_eq!(
+        json("scheduler/scheduler_config.json")["rescale_betas_zero_snr"],
+        false
+    );
+    let m = didsee_model::DidSee::load(
+        &model,
+        &candle_core::Device::Cpu,
+        &didsee_model::LoadOptions {
+            steps: Some(4),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(m.tasks(), 1);
 }

@@ -1,10 +1,12 @@
 //! The UNet trainer: the paper's recipe on a dataset with class maps (t = T-1, one step,
-//! x0 = -v, frozen VAE decoder, L1 depth + 0.1 x L1 semantic, AdamW).
+//! x0 = -v, frozen VAE decoder, L1 depth + 0.1 x L1 semantic, AdamW), or the ablation's
+//! baseline objective (standard diffusion training, [`Objective::Diffusion`]).
 
 use std::path::{Path, PathBuf};
 
 use candle_core::Device;
 use didsee_model::folder::ModelSource;
+use didsee_model::pipeline::LoadOptions;
 use didsee_model::train::named_vars;
 use didsee_model::train::optim::AdamW;
 use didsee_model::train::unet::UNetTrainer;
@@ -35,10 +37,82 @@ pub struct UNetConfig {
     pub object_rmse_weight: f64,
     /// Probability that a crop is placed on a transparent or specular pixel (the paper: 0).
     pub object_crops: f32,
+    /// What the UNet learns: the paper's single step, or the ablation's diffusion baseline.
+    pub objective: Objective,
+    /// Without the semantic enhancer (no task switcher, no cross-task attention).
+    pub depth_only: bool,
+    /// The zero-terminal-SNR rescale on or off; `None`: the start folder's.
+    pub zero_snr: Option<bool>,
+}
+
+/// The training objective (`didsee train --objective`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Objective {
+    /// The paper's: t = T-1 for every sample, one step, x0 = -v, L1 in pixel space.
+    #[default]
+    SingleStep,
+    /// Standard diffusion training (the ablation's baseline): a timestep drawn uniformly from
+    /// the schedule, v-prediction, MSE in latent space; inference then takes `--steps N`.
+    Diffusion,
+}
+
+impl Objective {
+    pub const ALLOWED: &'static str = "single-step, diffusion";
+
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "single-step" => Some(Self::SingleStep),
+            "diffusion" => Some(Self::Diffusion),
+            _ => None,
+        }
+    }
+}
+
+/// Rewrites the configs of the model folder `dir` so that it loads as it was trained:
+/// without the semantic enhancer and with the schedule chosen, as diffusers reads them too.
+pub fn write_overrides(
+    dir: &Path,
+    depth_only: bool,
+    zero_snr: Option<bool>,
+) -> Result<(), LabError> {
+    let edit = |file: &str, f: &dyn Fn(&mut serde_json::Map<String, serde_json::Value>)| {
+        let path = dir.join(file);
+        let text = std::fs::read_to_string(&path).at(&path)?;
+        let mut v: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| LabError::malformed(&path, e.to_string()))?;
+        let Some(map) = v.as_object_mut() else {
+            return Err(LabError::malformed(&path, "not a JSON object"));
+        };
+        f(map);
+        let text = serde_json::to_string_pretty(&v).map_err(|e| LabError::write(&path, e))?;
+        std::fs::write(&path, text + "\n").at(&path)
+    };
+    if depth_only {
+        edit("unet/config.json", &|m| {
+            m.insert("class_embed_type".into(), serde_json::Value::Null);
+            m.insert(
+                "projection_class_embeddings_input_dim".into(),
+                serde_json::Value::Null,
+            );
+        })?;
+        edit("didsee.json", &|m| {
+            m.insert("task_switcher".into(), false.into());
+            m.insert("cross_task_attention".into(), false.into());
+        })?;
+    }
+    if let Some(z) = zero_snr {
+        edit("scheduler/scheduler_config.json", &|m| {
+            m.insert("rescale_betas_zero_snr".into(), z.into());
+        })?;
+    }
+    Ok(())
 }
 
 struct UNetTask {
     trainer: UNetTrainer,
+    objective: Objective,
+    depth_only: bool,
+    zero_snr: Option<bool>,
     data: TrainingSet,
     cfg: LoopConfig,
     semantic_weight: f64,
@@ -56,7 +130,29 @@ impl TrainTask for UNetTask {
         let batch = self
             .data
             .batch(rng, self.cfg.batch, self.cfg.crop, &self.device)?;
-        let l = self.trainer.losses(&batch)?;
+        let l = match self.objective {
+            Objective::SingleStep => self.trainer.losses(&batch)?,
+            Objective::Diffusion => {
+                let n = batch.rgb.dim(0)?;
+                let t_max = self.trainer.model.schedule.num_train_timesteps() as u32;
+                let timesteps: Vec<usize> = (0..n).map(|_| rng.int(0, t_max) as usize).collect();
+                let device = self.device.clone();
+                let mut noise = |dims: &[usize]| -> didsee_model::Result<candle_core::Tensor> {
+                    let len: usize = dims.iter().product();
+                    let v: Vec<f32> = (0..len).map(|_| rng.gauss()).collect();
+                    Ok(candle_core::Tensor::from_vec(v, dims, &device)?)
+                };
+                self.trainer
+                    .diffusion_losses(&batch, &timesteps, &mut noise)?
+            }
+        };
+        if self.objective == Objective::Diffusion {
+            let v = f64::from(l.depth);
+            return Ok(MicroBatch {
+                grads: l.total.backward()?,
+                losses: vec![("loss", v), ("v_mse", v)],
+            });
+        }
         let (depth, semantic, object_rmse) = (
             f64::from(l.depth),
             f64::from(l.semantic),
@@ -79,6 +175,9 @@ impl TrainTask for UNetTask {
 
     fn message(&self, l: &[(&'static str, f64)]) -> String {
         let get = |k| l.iter().find(|(n, _)| *n == k).map_or(0.0, |(_, v)| *v);
+        if self.objective == Objective::Diffusion {
+            return format!("v MSE {:.4}", get("v_mse"));
+        }
         format!(
             "loss {:.4} (depth {:.1} mm, semantic {:.3})",
             get("loss"),
@@ -101,6 +200,7 @@ impl TrainTask for UNetTask {
         self.trainer
             .save_unet(&unet.join("diffusion_pytorch_model.safetensors"))?;
         optimiser.save(&dir.join("optimizer.safetensors"))?;
+        write_overrides(dir, self.depth_only, self.zero_snr)?;
         Ok(())
     }
 
@@ -124,7 +224,17 @@ pub fn train_unet(cfg: &LoopConfig, unet: &UNetConfig) -> Result<PathBuf, LabErr
         ),
     };
     let device = Device::Cpu;
-    let mut trainer = UNetTrainer::load(ModelSource::Dir(&source_dir), &device)?;
+    let options = LoadOptions {
+        depth_only: unet.depth_only,
+        zero_snr: unet.zero_snr,
+        ..Default::default()
+    };
+    let mut trainer = UNetTrainer::load_with(ModelSource::Dir(&source_dir), &device, &options)?;
+    if unet.objective == Objective::Diffusion && trainer.model.tasks() != 1 {
+        return Err(LabError::Options(
+            "--objective diffusion trains the depth task only: add --no-semantic".into(),
+        ));
+    }
     trainer.semantic_weight = unet.semantic_weight;
     trainer.object_rmse_weight = unet.object_rmse_weight;
     let [lo, hi] = trainer.model.config.default_range_m;
@@ -166,6 +276,9 @@ pub fn train_unet(cfg: &LoopConfig, unet: &UNetConfig) -> Result<PathBuf, LabErr
     );
     let mut task = UNetTask {
         trainer,
+        objective: unet.objective,
+        depth_only: unet.depth_only,
+        zero_snr: unet.zero_snr,
         data,
         cfg: cfg.clone(),
         semantic_weight: unet.semantic_weight,

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use didsee_lab::train::unet::{train_unet, UNetConfig};
+use didsee_lab::train::unet::{train_unet, Objective, UNetConfig};
 use didsee_lab::train::vae::{train_vae as train_vae_loop, VaeConfig};
 use didsee_lab::train::LoopConfig;
 
@@ -103,6 +103,20 @@ pub struct TrainArgs {
     /// paper: 0, uniform crops). Useful with crops much smaller than the frame.
     #[arg(long, default_value_t = 0.0, value_parser = probability)]
     object_crops: f32,
+    /// single-step (the paper's: t = T-1, x0 = -v, L1 in pixel space) or diffusion (the
+    /// ablation's baseline: a random timestep of the schedule, v-prediction, MSE in latent
+    /// space; serve or evaluate it with --steps N). diffusion needs --no-semantic.
+    #[arg(long, default_value = "single-step", value_parser = ["single-step", "diffusion"])]
+    objective: String,
+    /// Train without the semantic enhancer: no task switcher (the start folder's class
+    /// embedding is left out), no cross-task attention, the depth task only. The
+    /// checkpoints' configs say so.
+    #[arg(long)]
+    no_semantic: bool,
+    /// Noise schedule to train with: original or zero-snr (default: the start folder's).
+    /// The checkpoints' scheduler config says which.
+    #[arg(long, value_parser = ["original", "zero-snr"])]
+    schedule: Option<String>,
     /// AdamW learning rate (the paper: 5e-5).
     #[arg(long, default_value_t = 5e-5)]
     lr: f64,
@@ -236,6 +250,15 @@ pub fn train(a: TrainArgs) -> Result<()> {
         semantic_object_weight: a.semantic_object_weight,
         object_rmse_weight: a.object_rmse_weight,
         object_crops: a.object_crops,
+        objective: Objective::parse(&a.objective).ok_or_else(|| {
+            anyhow::anyhow!(
+                "--objective {}: allowed {}",
+                a.objective,
+                Objective::ALLOWED
+            )
+        })?,
+        depth_only: a.no_semantic,
+        zero_snr: a.schedule.as_deref().map(|s| s == "zero-snr"),
     };
     train_unet(&cfg, &unet)?;
     Ok(())
