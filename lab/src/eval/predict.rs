@@ -118,12 +118,13 @@ impl Predictor for Daemon {
 }
 
 /// Builds the in-process backend `name` (`NAME:model` for its unfused output); `model` is the
-/// model backend's folder and `device` where it runs. Every in-process method of `didsee eval`
-/// is built here.
+/// model backend's folder, `device` where it runs and `steps` its inference steps. Every
+/// in-process method of `didsee eval` is built here.
 pub fn in_process(
     name: &str,
     model: Option<&Path>,
     device: Option<&str>,
+    steps: Option<usize>,
 ) -> Result<Box<dyn Predictor>, LabError> {
     let (base, model_only) = match name.strip_suffix(":model") {
         Some(base) => (base, true),
@@ -133,6 +134,7 @@ pub fn in_process(
         name: base.to_string(),
         model: model.map(Path::to_path_buf),
         device: device.map(str::to_string),
+        steps,
         ..Default::default()
     };
     let backend = build(&spec).map_err(|e| {
@@ -191,7 +193,7 @@ mod tests {
 
     #[test]
     fn an_unknown_backend_is_named_once() {
-        let e = in_process("magic", None, None)
+        let e = in_process("magic", None, None, None)
             .err()
             .expect("refused")
             .to_string();

@@ -46,6 +46,10 @@ pub struct EvalArgs {
     /// Where the model backend runs: cpu or cuda.
     #[arg(long)]
     device: Option<String>,
+    /// Inference steps of the model backend (trailing DDIM; default: 1, DidSee's single
+    /// step). A model trained with `didsee train --objective diffusion` takes more.
+    #[arg(long)]
+    steps: Option<usize>,
     /// Evaluate through the daemon serving this iceoryx2 service instead of in-process
     /// (--backend, if given, must be the one it runs).
     #[arg(long)]
@@ -140,6 +144,9 @@ fn methods(a: &EvalArgs) -> Result<Vec<Box<dyn Predictor>>> {
     if a.model.is_some() && !names.iter().any(|n| is_model(n)) {
         bail!("--model is only used by --backend didsee");
     }
+    if a.steps.is_some() && !names.iter().any(|n| is_model(n)) {
+        bail!("--steps is only used by --backend didsee");
+    }
     let mut out = Vec::new();
     for (i, name) in names.iter().enumerate() {
         if names[..i].contains(name) {
@@ -147,7 +154,13 @@ fn methods(a: &EvalArgs) -> Result<Vec<Box<dyn Predictor>>> {
         }
         // One --model serves the didsee row; the classical rows take none.
         let model = is_model(name).then_some(a.model.as_deref()).flatten();
-        out.push(predict::in_process(name, model, a.device.as_deref())?);
+        let steps = is_model(name).then_some(a.steps).flatten();
+        out.push(predict::in_process(
+            name,
+            model,
+            a.device.as_deref(),
+            steps,
+        )?);
     }
     Ok(out)
 }
