@@ -299,6 +299,18 @@ fn bad_recordings_say_what_is_wrong_and_keep_what_was_done() {
         bag(&args)
     };
 
+    // The input itself as the output.
+    let o = bag(&[
+        good.to_str().unwrap(),
+        "--backend",
+        "fill",
+        "--out",
+        good.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("is the input recording"), "{}", text(&o));
+    assert!(read_all(&good).len() == 24, "the input is untouched");
+
     // No depth topic.
     let no_depth = dir.path().join("no-depth.mcap");
     rewrite(&good, &no_depth, |t, d| (t != DEPTH_TOPIC).then_some(d));

@@ -180,6 +180,16 @@ fn partial_path(out: &Path) -> PathBuf {
 pub fn run(o: &BagOptions, completer: &mut Completer) -> Result<BagSummary, LabError> {
     let t0 = Instant::now();
     let files = topics::input_files(&o.input)?;
+    let same = |f: &PathBuf| {
+        let canon = |p: &Path| std::fs::canonicalize(p).ok();
+        canon(f).is_some() && canon(f) == canon(&o.out)
+    };
+    if files.iter().any(same) {
+        return Err(LabError::Options(format!(
+            "--out {} is the input recording: write the completed one to another file",
+            o.out.display()
+        )));
+    }
     let scan = topics::scan(&files)?;
     let plan = topics::plan(&scan, &o.topics).map_err(|e| match e {
         LabError::Options(m) => LabError::Options(format!("{}: {m}", o.input.display())),
