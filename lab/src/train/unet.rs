@@ -135,7 +135,9 @@ impl TrainTask for UNetTask {
             Objective::Diffusion => {
                 let n = batch.rgb.dim(0)?;
                 let t_max = self.trainer.model.schedule.num_train_timesteps() as u32;
-                let timesteps: Vec<usize> = (0..n).map(|_| rng.int(0, t_max) as usize).collect();
+                // Uniform over the schedule's timesteps 0..T (`int` includes its upper bound).
+                let timesteps: Vec<usize> =
+                    (0..n).map(|_| rng.int(0, t_max - 1) as usize).collect();
                 let device = self.device.clone();
                 let mut noise = |dims: &[usize]| -> didsee_model::Result<candle_core::Tensor> {
                     let len: usize = dims.iter().product();
