@@ -175,8 +175,19 @@ fn describe_images(scan: &Scan) -> String {
     let images: Vec<String> = scan
         .topics
         .iter()
-        .filter(|t| t.schema == msgs::IMAGE)
-        .map(|t| format!("{} ({})", t.topic, t.encoding.as_deref().unwrap_or("?")))
+        .filter_map(|t| match t.schema.as_str() {
+            msgs::IMAGE => Some(format!(
+                "{} ({})",
+                t.topic,
+                t.encoding.as_deref().unwrap_or("?")
+            )),
+            // image_transport's compressed topics: their PNG / JPEG payloads are not decoded.
+            "sensor_msgs/msg/CompressedImage" => Some(format!(
+                "{} (CompressedImage, not read: record or republish it raw)",
+                t.topic
+            )),
+            _ => None,
+        })
         .collect();
     if images.is_empty() {
         "no sensor_msgs/msg/Image topic".into()
@@ -354,4 +365,83 @@ pub fn listing(scan: &Scan, plan: &Result<Plan, LabError>) -> String {
 /// `Image` decoding for the main pass: the message, or why it cannot be read.
 pub(crate) fn decode_image<'a>(data: &'a [u8], topic: &str) -> Result<Image<'a>, String> {
     msgs::decode::<Image>(data).map_err(|e| format!("{topic}: not a readable {}: {e}", msgs::IMAGE))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn topic(name: &str, schema: &str, encoding: Option<&str>) -> TopicSummary {
+        TopicSummary {
+            topic: name.into(),
+            schema: schema.into(),
+            schema_data: Vec::new(),
+            messages: 3,
+            encoding: encoding.map(str::to_string),
+            size: Some((64, 48)),
+        }
+    }
+
+    fn scan(topics: Vec<TopicSummary>) -> Scan {
+        Scan {
+            files: vec![],
+            topics,
+            messages: 9,
+            damage: None,
+        }
+    }
+
+    #[test]
+    fn realsense_topics_pair_the_aligned_depth_and_its_camera_info() {
+        let s = scan(vec![
+            topic("/camera/color/image_raw", msgs::IMAGE, Some("rgb8")),
+            topic("/camera/depth/image_rect_raw", msgs::IMAGE, Some("16UC1")),
+            topic(
+                "/camera/aligned_depth_to_color/image_raw",
+                msgs::IMAGE,
+                Some("16UC1"),
+            ),
+            topic("/camera/infra1/image_rect_raw", msgs::IMAGE, Some("mono8")),
+            topic("/camera/color/camera_info", msgs::CAMERA_INFO, None),
+            topic(
+                "/camera/aligned_depth_to_color/camera_info",
+                msgs::CAMERA_INFO,
+                None,
+            ),
+        ]);
+        let p = plan(&s, &TopicChoice::default()).unwrap();
+        assert_eq!(p.depth, "/camera/aligned_depth_to_color/image_raw");
+        assert_eq!(p.colour, "/camera/color/image_raw");
+        assert_eq!(
+            p.camera_info.as_deref(),
+            Some("/camera/aligned_depth_to_color/camera_info")
+        );
+    }
+
+    #[test]
+    fn compressed_colour_is_named_as_the_reason() {
+        let s = scan(vec![
+            topic(
+                "/camera/color/image_raw/compressed",
+                "sensor_msgs/msg/CompressedImage",
+                None,
+            ),
+            topic("/camera/depth/image_raw", msgs::IMAGE, Some("32FC1")),
+        ]);
+        let e = plan(&s, &TopicChoice::default()).unwrap_err().to_string();
+        assert!(
+            e.contains("no colour topic") && e.contains("CompressedImage"),
+            "{e}"
+        );
+        let two = scan(vec![
+            topic("/a/image", msgs::IMAGE, Some("rgb8")),
+            topic("/b/image", msgs::IMAGE, Some("bgr8")),
+            topic("/a/depth", msgs::IMAGE, Some("16UC1")),
+        ]);
+        let e = plan(&two, &TopicChoice::default()).unwrap_err().to_string();
+        assert!(
+            e.contains("2 colour topics") && e.contains("--color-topic"),
+            "{e}"
+        );
+    }
 }
