@@ -292,6 +292,7 @@ fn synth_train_vae_init_train_and_resume_make_a_servable_model() {
     };
     assert_eq!(json("didsee.json")["task_switcher"], false);
     assert_eq!(json("didsee.json")["cross_task_attention"], false);
+    assert_eq!(json("didsee.json")["target_input"], "noise");
     assert!(json("unet/config.json")["class_embed_type"].is_null());
     assert_eq!(
         json("scheduler/scheduler_config.json")["rescale_betas_zero_snr"],

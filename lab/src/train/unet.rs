@@ -69,9 +69,12 @@ impl Objective {
 }
 
 /// Rewrites the configs of the model folder `dir` so that it loads as it was trained:
-/// without the semantic enhancer and with the schedule chosen, as diffusers reads them too.
+/// without the semantic enhancer, with the schedule chosen, and for the diffusion objective
+/// with inference starting from noise (what training noised the target towards), as
+/// diffusers reads them too.
 pub fn write_overrides(
     dir: &Path,
+    objective: Objective,
     depth_only: bool,
     zero_snr: Option<bool>,
 ) -> Result<(), LabError> {
@@ -98,6 +101,11 @@ pub fn write_overrides(
         edit("didsee.json", &|m| {
             m.insert("task_switcher".into(), false.into());
             m.insert("cross_task_attention".into(), false.into());
+        })?;
+    }
+    if objective == Objective::Diffusion {
+        edit("didsee.json", &|m| {
+            m.insert("target_input".into(), "noise".into());
         })?;
     }
     if let Some(z) = zero_snr {
@@ -202,7 +210,7 @@ impl TrainTask for UNetTask {
         self.trainer
             .save_unet(&unet.join("diffusion_pytorch_model.safetensors"))?;
         optimiser.save(&dir.join("optimizer.safetensors"))?;
-        write_overrides(dir, self.depth_only, self.zero_snr)?;
+        write_overrides(dir, self.objective, self.depth_only, self.zero_snr)?;
         Ok(())
     }
 
@@ -302,6 +310,8 @@ pub fn train_unet(cfg: &LoopConfig, unet: &UNetConfig) -> Result<PathBuf, LabErr
         &model,
         &["trainer_state.json", "optimizer.safetensors"],
     )?;
+    // Again here: a run resumed at its last step (nothing left to train) still gets them.
+    write_overrides(&model, unet.objective, unet.depth_only, unet.zero_snr)?;
     println!(
         "trained {} steps in {:.0} s; model: {} (serve it with `didsee serve --backend didsee --model {}`)",
         state.step,
