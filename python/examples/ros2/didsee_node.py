@@ -47,7 +47,11 @@ class DidseeNode(Node):
             scale = None
         try:
             with self.client.complete(
-                rgb, d, depth_scale=scale, K=info.k, bgr=colour.encoding == "bgr8"
+                rgb,
+                d,
+                depth_scale=scale,
+                K=dc.intrinsics_from_camera_info(info.k),
+                bgr=colour.encoding == "bgr8",
             ) as r:
                 out = Image(
                     header=depth.header,  # same stamp and optical frame
