@@ -140,15 +140,8 @@ fn in_process(
         DepthRangePreset::Explicit => s.range,
         p => p.range(),
     };
-    let mut depth_m = depth.metres();
     // As the daemon does: depth outside an explicit or preset window is no depth.
-    if let Some(r) = range {
-        for z in &mut depth_m {
-            if !(r.min_m..=r.max_m).contains(z) {
-                *z = f32::NAN;
-            }
-        }
-    }
+    let depth_m = depth.metres(range);
     let input = BackendInput {
         width: colour.width as usize,
         height: colour.height as usize,

@@ -3,7 +3,8 @@
 
 use std::borrow::Cow;
 
-use didsee_proto::Intrinsics;
+use didsee_backends::fill::depth_to_metres;
+use didsee_proto::{DepthRange, DepthView, Intrinsics};
 
 use super::msgs::{self, CameraInfo, CdrError, Header, Image, PointCloud2, PointField};
 
@@ -58,30 +59,23 @@ pub struct DepthFrame {
 }
 
 impl DepthFrame {
-    /// Metres, NaN where the sensor gave no depth.
-    pub fn metres(&self) -> Vec<f32> {
+    /// The depth as the daemon's request path sees it.
+    pub fn view(&self) -> DepthView<'_> {
         match &self.units {
-            DepthUnits::Millimetres(mm) => mm
-                .iter()
-                .map(|&u| {
-                    if u == 0 {
-                        f32::NAN
-                    } else {
-                        f32::from(u) * 1e-3
-                    }
-                })
-                .collect(),
-            DepthUnits::Metres(m) => m
-                .iter()
-                .map(|&z| {
-                    if z.is_finite() && z > 0.0 {
-                        z
-                    } else {
-                        f32::NAN
-                    }
-                })
-                .collect(),
+            DepthUnits::Millimetres(mm) => DepthView::U16 {
+                units: Cow::Borrowed(mm),
+                scale_m_per_unit: 1e-3,
+            },
+            DepthUnits::Metres(m) => DepthView::F32Metres(Cow::Borrowed(m)),
         }
+    }
+
+    /// Metres, NaN where the sensor gave no depth (or outside `range`), converted as the
+    /// daemon converts a request's depth.
+    pub fn metres(&self, range: Option<DepthRange>) -> Vec<f32> {
+        let mut out = Vec::new();
+        depth_to_metres(&self.view(), range, &mut out);
+        out
     }
 }
 
@@ -333,7 +327,7 @@ mod tests {
             0x03, 0xE8, 0, 0, 0xAA, 0xAA, 0x07, 0xD0, 0xFF, 0xFF, 0xAA, 0xAA,
         ];
         let d = depth_frame(&image("16UC1", 2, 2, 6, data, true)).unwrap();
-        let m = d.metres();
+        let m = d.metres(None);
         assert_eq!(m[0], 1.0);
         assert!(m[1].is_nan());
         assert_eq!(m[2], 2.0);
@@ -344,7 +338,7 @@ mod tests {
             .collect();
         let m = depth_frame(&image("32FC1", 2, 2, 8, f, false))
             .unwrap()
-            .metres();
+            .metres(None);
         assert_eq!(m[0], 0.5);
         assert!(m[1].is_nan() && m[2].is_nan(), "NaN and 0 are no depth");
         assert_eq!(m[3], 3.0);
