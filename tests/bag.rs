@@ -189,6 +189,7 @@ fn fill_in_process_keeps_the_sensor_and_fills_every_hole() {
     let dir = tempfile::tempdir().unwrap();
     let input = example_bag(dir.path(), 3);
     let out = dir.path().join("out.mcap");
+    std::fs::write(&out, b"an earlier run's output").unwrap();
     let o = bag(&[
         input.to_str().unwrap(),
         "--backend",
@@ -375,6 +376,11 @@ fn bad_recordings_say_what_is_wrong_and_keep_what_was_done() {
     let done = output.iter().filter(|m| m.topic == COMPLETED).count();
     assert!((1..6).contains(&done), "{done} frames kept\n{t}");
     assert!(t.contains(&format!("holds the {done} frames")), "{t}");
+
+    // A refused run leaves the earlier output alone.
+    assert!(!run(&no_depth, &[]).status.success());
+    let kept = read_all(&out);
+    assert_eq!(kept.len(), output.len(), "the earlier output is kept");
 }
 
 #[test]

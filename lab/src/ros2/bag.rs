@@ -3,7 +3,8 @@
 //!
 //! The output is written to `OUT.partial` and renamed when finished, so OUT is either absent
 //! or a complete, readable MCAP file, also when the input is damaged part-way or the daemon
-//! goes away: it then holds everything before that point.
+//! goes away: it then holds everything before that point. An OUT from before is removed
+//! once the run has started (after the input and the topics have been checked).
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -255,12 +256,22 @@ pub fn run(o: &BagOptions, completer: &mut Completer) -> Result<BagSummary, LabE
     let pb = crate::train::run::progress(scan.messages, 0, "bag", "messages");
     let (tx, rx) = sync_channel(WRITE_QUEUE);
     let written = std::thread::scope(|s| {
+        // A previous OUT is removed while the run goes on: freeing a large file on ext4
+        // waits on the journal (0.4 s for 768 MB), and renaming over it is slower still
+        // (the rename first flushes the new file: ext4's `auto_da_alloc`).
+        let old = o
+            .out
+            .is_file()
+            .then(|| s.spawn(|| std::fs::remove_file(&o.out)));
         let writer = s.spawn(|| output::write_all(rx, w, &out_topics, &image_schema));
         let read = run.messages(&files, &tx, &pb);
         drop(tx);
         let written = writer
             .join()
             .unwrap_or_else(|_| Err(mcap::McapError::AttemptedWriteAfterFailure));
+        if let Some(Ok(Err(e))) = old.map(|t| t.join()) {
+            tracing::warn!("could not remove the old {}: {e}", o.out.display());
+        }
         read.and(written.map_err(wfail))
     });
     pb.finish_and_clear();
