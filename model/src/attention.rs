@@ -1,11 +1,12 @@
 //! Attention: multi-head (self, text cross, and DidSee's cross-task joint self-attention), the
 //! transformer block and the spatial transformer of the UNet, and the VAE's attention block.
 
-use candle_core::{Module, Tensor};
+use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{linear, linear_no_bias, Linear, VarBuilder};
 
 use crate::blocks::conv1x1;
 use crate::error::Result;
+use crate::flash_attention::flash_attention;
 use crate::layers::{geglu, group_norm, layer_norm, softmax_scaled_last_dim, GroupNorm, LayerNorm};
 
 /// Bytes of attention scores one chunk of queries may hold (f32, every sample and head).
@@ -16,6 +17,36 @@ pub const SCORE_CHUNK_BYTES: usize = 64 << 20;
 /// the tokens, not quadratically. Each query row's softmax is over all keys, so the result is
 /// the one of a single piece.
 pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, rows: usize) -> Result<Tensor> {
+    let (b, h, n, d) = q.dims4()?;
+    let m = k.dim(2)?;
+    let untracked = !(q.track_op() || k.track_op() || v.track_op());
+    let cpu_f32 = [q, k, v]
+        .iter()
+        .all(|t| matches!(t.device(), Device::Cpu) && t.dtype() == DType::F32);
+    if untracked && cpu_f32 && m > 0 {
+        let values = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
+        let out = flash_attention(
+            &values(q)?,
+            &values(k)?,
+            &values(v)?,
+            b * h,
+            (n, m, d),
+            scale as f32,
+        );
+        return Ok(Tensor::from_vec(out, (b, h, n, d), q.device())?);
+    }
+    attend_in_query_chunks(q, k, v, scale, rows)
+}
+
+/// The differentiable route of [`attend`]: candle's matmul and softmax, `rows` queries at a
+/// time.
+fn attend_in_query_chunks(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f64,
+    rows: usize,
+) -> Result<Tensor> {
     let n = q.dim(2)?;
     let kt = k.t()?;
     if rows >= n {
@@ -293,14 +324,14 @@ mod tests {
     use super::*;
 
     #[test]
-    fn attention_in_query_chunks_equals_one_piece() {
+    fn attention_in_query_chunks_and_in_key_blocks_equal_one_piece() {
         let dev = candle_core::Device::Cpu;
         let q = Tensor::randn(0f32, 1.0, (2, 3, 37, 8), &dev).unwrap();
-        let k = Tensor::randn(0f32, 1.0, (2, 3, 53, 8), &dev).unwrap();
-        let v = Tensor::randn(0f32, 1.0, (2, 3, 53, 8), &dev).unwrap();
-        let whole = attend(&q, &k, &v, 0.35, 37).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (2, 3, 300, 8), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (2, 3, 300, 8), &dev).unwrap();
+        let whole = attend_in_query_chunks(&q, &k, &v, 0.35, 37).unwrap();
         for rows in [1, 5, 36] {
-            let chunked = attend(&q, &k, &v, 0.35, rows).unwrap();
+            let chunked = attend_in_query_chunks(&q, &k, &v, 0.35, rows).unwrap();
             let e = (&chunked - &whole)
                 .unwrap()
                 .abs()
@@ -313,6 +344,19 @@ mod tests {
                 .unwrap();
             assert!(e < 1e-6, "rows {rows}: {e}");
         }
+        // Untracked CPU tensors take the key-block kernel.
+        let flash = attend(&q, &k, &v, 0.35, 1).unwrap();
+        let e = (&flash - &whole)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(e < 1e-6, "flash attention: {e}");
         // 64 MiB of scores: 6 sample-heads x 10 000 keys leave 279 query rows per chunk.
         assert_eq!(query_rows_per_chunk(6, 10_000), 279);
     }

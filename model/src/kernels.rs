@@ -318,7 +318,7 @@ fn softmax_block(o: &mut [f32], xs: &[f32], row_len: usize, scale: f32) {
 
 /// A sum with eight independent accumulators, so the additions vectorise.
 #[inline(always)]
-fn sum8(xs: &[f32]) -> f32 {
+pub(crate) fn sum8(xs: &[f32]) -> f32 {
     let mut acc = [0f32; 8];
     let mut chunks = xs.chunks_exact(8);
     for c in &mut chunks {

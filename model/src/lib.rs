@@ -12,6 +12,7 @@ pub mod config;
 pub mod convert;
 pub mod embeddings;
 pub mod error;
+pub mod flash_attention;
 pub mod folder;
 pub mod interrupt;
 pub mod kernels;

@@ -2,24 +2,19 @@
 //! the frame size alone, so a caller can refuse a frame before running out of memory.
 //!
 //! The largest terms: the autoencoder's full-resolution activations (it runs one image at a
-//! time), the UNet's skip tensors, and the attention scores, which are computed a chunk of
-//! queries at a time (`attention::SCORE_CHUNK_BYTES`), so they are bounded instead of
-//! quadratic in the tokens. A factor covers the temporaries alive next to each.
+//! time) and the UNet's skip tensors. Attention holds no score matrix
+//! ([`crate::flash_attention`]), only copies of its queries, keys and values. A factor
+//! covers the temporaries alive next to each.
 
-use crate::attention::SCORE_CHUNK_BYTES;
 use crate::pipeline::DidSee;
 
 const F32: u64 = 4;
 /// Tensors of one block's size alive at once (input, residual, normalised, output, ...);
 /// calibrated on peak RSS (docs/measurements.md).
 const LIVE_ACTIVATIONS: u64 = 8;
-/// Score matrix, its softmax and the exponentials in between.
-const LIVE_SCORES: u64 = 3;
-
-/// Bytes alive for `count` f32 attention scores computed a chunk of queries at a time.
-fn scores(count: u64) -> u64 {
-    (count * F32).min(SCORE_CHUNK_BYTES as u64) * LIVE_SCORES
-}
+/// Queries, keys and values, each as a tensor and as the attention kernel's copy, the
+/// transposed keys and the output.
+const LIVE_ATTENTION: u64 = 3;
 
 impl DidSee {
     /// Peak bytes of `frames` frames of `width` x `height` in one `predict` call, weights not
@@ -46,15 +41,10 @@ impl DidSee {
             vae_peak = vae_peak.max(ch as u64 * px * F32 * LIVE_ACTIVATIONS);
         }
         let factor = vae.downsampling_factor() as u64;
-        let latent_px = (w / factor) * (h / factor);
-        if vae.mid_block_add_attention.unwrap_or(true) {
-            vae_peak = vae_peak.max(scores(latent_px * latent_px));
-        }
 
         // UNet on `tasks * n` samples: every level's skip tensors stay alive until the up
-        // path, and each attention level holds its score matrices.
+        // path, next to the largest attention level's working set.
         let unet = &self.unet.config;
-        let heads = unet.heads();
         let samples = tasks * n;
         let joint = if self.config.cross_task_attention {
             tasks
@@ -72,9 +62,8 @@ impl DidSee {
                 .is_some_and(|t| t.starts_with("CrossAttn"));
             if has_attention {
                 // Queries are one sample's tokens, keys the tokens of its task group.
-                let h = heads.get(level).copied().unwrap_or(1) as u64;
-                let qkv = ch as u64 * tokens * samples * F32 * (3 + joint);
-                attention = attention.max(scores(tokens * tokens * joint * samples * h) + qkv);
+                let qkv = ch as u64 * tokens * samples * F32 * (1 + 2 * joint);
+                attention = attention.max(qkv * LIVE_ATTENTION);
             }
         }
         let inputs = n * w * h * F32 * 3 * (2 + tasks);
@@ -94,16 +83,16 @@ mod tests {
     }
 
     #[test]
-    fn the_estimate_grows_with_pixels_and_frames_and_stays_bounded_by_attention_chunks() {
+    fn the_estimate_grows_with_pixels_and_frames_and_linearly_with_attention_tokens() {
         let m = tiny();
         let small = m.estimate_peak_bytes(64, 48, 1);
         assert!(small > 0);
         assert!(m.estimate_peak_bytes(64, 48, 2) > small);
         let big = m.estimate_peak_bytes(128, 96, 1);
         assert!(big > 2 * small, "{small} -> {big}");
-        // The tiny model attends at half resolution; chunked scores keep a 640x480 frame
-        // near linear: 100x the pixels of 64x48 within far less than 100^2 the memory.
+        // The tiny model attends at half resolution, and attention holds no score matrix:
+        // 100x the pixels of 64x48 take about 100x the memory, not 100^2.
         let large = m.estimate_peak_bytes(640, 480, 1);
-        assert!(large < 200 * small && large < 2 << 30, "{small} -> {large}");
+        assert!(large < 150 * small && large < 1 << 30, "{small} -> {large}");
     }
 }

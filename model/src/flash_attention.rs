@@ -1,0 +1,240 @@
+//! softmax(scale q k^T) v on the CPU without the [queries x keys] score matrix: keys and
+//! values are taken a block at a time and each query row keeps a running maximum, a running
+//! sum and its weighted values (the online softmax of flash attention). Memory is the output
+//! plus one block of scores per parallel task, so it grows linearly with the tokens; the
+//! scores never leave the cache, where the matrix route wrote and re-read them (92 MB per
+//! cross-task attention layer of the embedded model at 640x480) and faulted in a fresh
+//! buffer for each.
+//!
+//! Forward only: [`crate::attention::attend`] uses it when no gradient is being recorded.
+
+use multiversion::multiversion;
+use rayon::prelude::*;
+
+use crate::kernels::{exp, sum8};
+
+/// Query rows that share each loaded key and value (a register tile).
+const ROWS: usize = 4;
+/// Keys per block: the block's keys (transposed) and values stay in the L1 / L2 cache.
+const KEYS: usize = 256;
+/// Query rows per parallel task.
+const TASK_ROWS: usize = 32;
+
+/// One (sample, head) pair's queries, keys and values, each `[tokens, dim]` row-major.
+struct Head<'a> {
+    /// Keys transposed, `[dim, keys]`: a query row's scores against a block are then
+    /// `dim` vectorised multiply-adds over contiguous keys.
+    kt: &'a [f32],
+    v: &'a [f32],
+    keys: usize,
+    dim: usize,
+}
+
+/// softmax(scale q k^T) v for `pairs` (sample, head) pairs: `q` is `[pairs, n, dim]`, `k`
+/// and `v` are `[pairs, m, dim]`, the result is `[pairs, n, dim]`. Each output row is the
+/// one of the plain formula up to rounding (the maximum and sum are accumulated block by
+/// block). `m` must be positive.
+pub fn flash_attention(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    pairs: usize,
+    (n, m, dim): (usize, usize, usize),
+    scale: f32,
+) -> Vec<f32> {
+    debug_assert!(m > 0 && q.len() == pairs * n * dim && k.len() == pairs * m * dim);
+    let mut kt = vec![0f32; k.len()];
+    kt.par_chunks_mut(m * dim)
+        .zip(k.par_chunks(m * dim))
+        .for_each(|(t, k)| {
+            for (j, row) in k.chunks_exact(dim).enumerate() {
+                for (d, &x) in row.iter().enumerate() {
+                    t[d * m + j] = x;
+                }
+            }
+        });
+    let mut out = vec![0f32; q.len()];
+    out.par_chunks_mut(n * dim)
+        .zip(q.par_chunks(n * dim))
+        .enumerate()
+        .for_each(|(p, (o, q))| {
+            let head = Head {
+                kt: &kt[p * m * dim..(p + 1) * m * dim],
+                v: &v[p * m * dim..(p + 1) * m * dim],
+                keys: m,
+                dim,
+            };
+            o.par_chunks_mut(TASK_ROWS * dim)
+                .zip(q.par_chunks(TASK_ROWS * dim))
+                .for_each(|(o, q)| query_rows(&head, q, o, scale));
+        });
+    out
+}
+
+/// The rows of one task, [`ROWS`] at a time. Compiled for AVX-512 and AVX2 + FMA as well as
+/// the baseline, picked at run time.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
+fn query_rows(head: &Head, q: &[f32], o: &mut [f32], scale: f32) {
+    // The common head widths get a loop of known length (unrolled into whole vectors).
+    match head.dim {
+        16 => rows_of(head, q, o, scale, 16),
+        32 => rows_of(head, q, o, scale, 32),
+        64 => rows_of(head, q, o, scale, 64),
+        d => rows_of(head, q, o, scale, d),
+    }
+}
+
+#[inline(always)]
+fn rows_of(head: &Head, q: &[f32], o: &mut [f32], scale: f32, dim: usize) {
+    let mut scores = vec![0f32; ROWS * KEYS];
+    let mut qs = vec![0f32; ROWS * dim];
+    for (o, q) in o.chunks_mut(ROWS * dim).zip(q.chunks(ROWS * dim)) {
+        let rows = q.len() / dim;
+        for (s, &x) in qs.iter_mut().zip(q) {
+            *s = x * scale;
+        }
+        o.fill(0.0);
+        let mut max = [f32::NEG_INFINITY; ROWS];
+        let mut sum = [0f32; ROWS];
+        for j0 in (0..head.keys).step_by(KEYS) {
+            let kb = KEYS.min(head.keys - j0);
+            for r in 0..rows {
+                let s = &mut scores[r * KEYS..r * KEYS + kb];
+                s.fill(0.0);
+                for d in 0..dim {
+                    let qd = qs[r * dim + d];
+                    let kt = &head.kt[d * head.keys + j0..d * head.keys + j0 + kb];
+                    for (s, &k) in s.iter_mut().zip(kt) {
+                        *s += qd * k;
+                    }
+                }
+                let block_max = s.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+                let new_max = max[r].max(block_max);
+                // The first block: exp(-inf) is 0 here (clamped to e^-87), and so are the
+                // sum and the values so far.
+                let carry = exp(max[r] - new_max);
+                max[r] = new_max;
+                for x in s.iter_mut() {
+                    *x = exp(*x - new_max);
+                }
+                sum[r] = sum[r] * carry + sum8(s);
+                for x in &mut o[r * dim..(r + 1) * dim] {
+                    *x *= carry;
+                }
+            }
+            let v = &head.v[j0 * dim..(j0 + kb) * dim];
+            for (j, vrow) in v.chunks_exact(dim).enumerate() {
+                for r in 0..rows {
+                    let p = scores[r * KEYS + j];
+                    for (x, &y) in o[r * dim..(r + 1) * dim].iter_mut().zip(vrow) {
+                        *x += p * y;
+                    }
+                }
+            }
+        }
+        for r in 0..rows {
+            let inv = 1.0 / sum[r];
+            for x in &mut o[r * dim..(r + 1) * dim] {
+                *x *= inv;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The plain formula in f64.
+    fn reference(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        (n, m, d): (usize, usize, usize),
+        scale: f32,
+    ) -> Vec<f32> {
+        let mut out = vec![0f32; n * d];
+        for i in 0..n {
+            let s: Vec<f64> = (0..m)
+                .map(|j| {
+                    (0..d)
+                        .map(|c| q[i * d + c] as f64 * k[j * d + c] as f64)
+                        .sum::<f64>()
+                        * scale as f64
+                })
+                .collect();
+            let max = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let e: Vec<f64> = s.iter().map(|x| (x - max).exp()).collect();
+            let total: f64 = e.iter().sum();
+            for c in 0..d {
+                out[i * d + c] =
+                    ((0..m).map(|j| e[j] * v[j * d + c] as f64).sum::<f64>() / total) as f32;
+            }
+        }
+        out
+    }
+
+    fn noise(len: usize, seed: u32, amplitude: f32) -> Vec<f32> {
+        let mut x = seed.wrapping_mul(2_654_435_761).max(1);
+        (0..len)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 17;
+                x ^= x << 5;
+                (x as f32 / u32::MAX as f32 * 2.0 - 1.0) * amplitude
+            })
+            .collect()
+    }
+
+    #[test]
+    fn equals_the_plain_formula_across_blocks_rows_and_widths() {
+        // Key counts below, at and across the block size; row counts that leave remainders
+        // of the register tile and of a task; the specialised widths and another one.
+        for (pairs, n, m, d) in [
+            (2, 37, 53, 16),
+            (1, 70, 256, 32),
+            (3, 5, 600, 64),
+            (1, 33, 257, 8),
+            (1, 1, 1, 3),
+        ] {
+            let q = noise(pairs * n * d, 1, 2.0);
+            let k = noise(pairs * m * d, 2, 2.0);
+            let v = noise(pairs * m * d, 3, 1.0);
+            let ours = flash_attention(&q, &k, &v, pairs, (n, m, d), 0.35);
+            for p in 0..pairs {
+                let want = reference(
+                    &q[p * n * d..(p + 1) * n * d],
+                    &k[p * m * d..(p + 1) * m * d],
+                    &v[p * m * d..(p + 1) * m * d],
+                    (n, m, d),
+                    0.35,
+                );
+                let got = &ours[p * n * d..(p + 1) * n * d];
+                let e = got
+                    .iter()
+                    .zip(&want)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0f32, f32::max);
+                assert!(e < 2e-6, "pairs {pairs} n {n} m {m} d {d}: {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn large_scores_do_not_overflow() {
+        // Scores of several hundred: the running maximum keeps every exponential <= 1.
+        let (n, m, d) = (4, 300, 16);
+        let q = noise(n * d, 4, 30.0);
+        let k = noise(m * d, 5, 30.0);
+        let v = noise(m * d, 6, 1.0);
+        let ours = flash_attention(&q, &k, &v, 1, (n, m, d), 1.0);
+        let want = reference(&q, &k, &v, (n, m, d), 1.0);
+        assert!(ours.iter().all(|x| x.is_finite()));
+        let e = ours
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(e < 1e-5, "{e}");
+    }
+}
