@@ -7,6 +7,7 @@
 //! recorded and falls back to candle's differentiable ops otherwise.
 
 use multiversion::multiversion;
+use multiversion::target::selected_target;
 use rayon::prelude::*;
 
 /// Geometry of a square-kernel 2-D convolution.
@@ -133,9 +134,19 @@ struct ConvPlan<'a> {
 
 /// One parallel task of [`conv2d`]: `CO_BLOCK` output channels of `ROW_BLOCK` rows of sample
 /// `b`. Compiled for AVX-512 and AVX2 as well as the baseline and picked at run time (the
-/// register tile is 8 columns wide); every version computes the same sums in the same order.
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
+/// register tile is 8 columns wide). The sums keep their order in every version; the AVX
+/// versions fuse each multiply-add (one rounding instead of two).
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl+fma", "x86_64+avx2+fma"))]
 fn conv_tile<'a>(p: &ConvPlan<'a>, b: usize, cb: usize, rb: usize) -> Vec<f32> {
+    if selected_target!().supports_feature_str("fma") {
+        conv_tile_with::<true>(p, b, cb, rb)
+    } else {
+        conv_tile_with::<false>(p, b, cb, rb)
+    }
+}
+
+#[inline(always)]
+fn conv_tile_with<const FUSED: bool>(p: &ConvPlan, b: usize, cb: usize, rb: usize) -> Vec<f32> {
     let (s, xp, wb, bias) = (p.s, p.xp, p.wb, p.bias);
     let (ho, wo, hp, wp) = (p.ho, p.wo, p.hp, p.wp);
     let (k, st) = (s.kernel, s.stride);
@@ -173,7 +184,7 @@ fn conv_tile<'a>(p: &ConvPlan<'a>, b: usize, cb: usize, rb: usize) -> Vec<f32> {
                         }
                         for (a, &w) in acc.iter_mut().zip(wv) {
                             for (al, &xl) in a.iter_mut().zip(&xv) {
-                                *al += w * xl;
+                                *al = mul_add::<FUSED>(w, xl, *al);
                             }
                         }
                     }
@@ -187,6 +198,17 @@ fn conv_tile<'a>(p: &ConvPlan<'a>, b: usize, cb: usize, rb: usize) -> Vec<f32> {
         }
     }
     tile
+}
+
+/// a * b + c, as one fused instruction where `FUSED` (set by a multiversioned kernel whose
+/// target has FMA); without FMA `mul_add` would be a libm call.
+#[inline(always)]
+pub(crate) fn mul_add<const FUSED: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FUSED {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
 }
 
 /// im2col of a square-kernel convolution: `[B, Cin * k * k (+ 1), Ho * Wo]` (row `(ci, ky,
