@@ -75,18 +75,12 @@ pub fn flash_attention(
 /// the baseline, picked at run time.
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
 fn query_rows(head: &Head, q: &[f32], o: &mut [f32], scale: f32) {
-    // The common head widths get a loop of known length (unrolled into whole vectors).
-    match head.dim {
-        16 => rows_of(head, q, o, scale, 16),
-        32 => rows_of(head, q, o, scale, 32),
-        64 => rows_of(head, q, o, scale, 64),
-        d => rows_of(head, q, o, scale, d),
-    }
-}
-
-#[inline(always)]
-fn rows_of(head: &Head, q: &[f32], o: &mut [f32], scale: f32, dim: usize) {
+    // The head width stays a run-time value: loops of a known length of 16 were unrolled
+    // into scalar code.
+    let dim = head.dim;
     let mut scores = vec![0f32; ROWS * KEYS];
+    // The same probabilities key by key, `[KEYS, ROWS]`.
+    let mut by_key = vec![0f32; KEYS * ROWS];
     let mut qs = vec![0f32; ROWS * dim];
     for (o, q) in o.chunks_mut(ROWS * dim).zip(q.chunks(ROWS * dim)) {
         let rows = q.len() / dim;
@@ -123,11 +117,20 @@ fn rows_of(head: &Head, q: &[f32], o: &mut [f32], scale: f32, dim: usize) {
                 }
             }
             let v = &head.v[j0 * dim..(j0 + kb) * dim];
-            for (j, vrow) in v.chunks_exact(dim).enumerate() {
-                for r in 0..rows {
-                    let p = scores[r * KEYS + j];
-                    for (x, &y) in o[r * dim..(r + 1) * dim].iter_mut().zip(vrow) {
-                        *x += p * y;
+            if rows == ROWS && dim.is_multiple_of(LANES) {
+                for j in 0..kb {
+                    for r in 0..ROWS {
+                        by_key[j * ROWS + r] = scores[r * KEYS + j];
+                    }
+                }
+                add_values_tiled(o, &by_key[..kb * ROWS], v, dim);
+            } else {
+                for (j, vrow) in v.chunks_exact(dim).enumerate() {
+                    for r in 0..rows {
+                        let p = scores[r * KEYS + j];
+                        for (x, &y) in o[r * dim..(r + 1) * dim].iter_mut().zip(vrow) {
+                            *x += p * y;
+                        }
                     }
                 }
             }
@@ -137,6 +140,38 @@ fn rows_of(head: &Head, q: &[f32], o: &mut [f32], scale: f32, dim: usize) {
             for x in &mut o[r * dim..(r + 1) * dim] {
                 *x *= inv;
             }
+        }
+    }
+}
+
+/// Output columns per register tile of [`add_values_tiled`].
+const LANES: usize = 8;
+
+/// o[r] += sum over the block's keys j of p[j][r] v[j], for the [`ROWS`] rows of `o`
+/// (`[ROWS, dim]`, `dim` a multiple of [`LANES`]; `p` is `[keys, ROWS]`): a [`ROWS`] x
+/// [`LANES`] tile of the output stays in registers while every key adds to it, four
+/// independent accumulators for each loaded piece of a value row. Written as a plain loop
+/// over a row's width, the same sum came out scalar.
+#[inline(always)]
+fn add_values_tiled(o: &mut [f32], p: &[f32], v: &[f32], dim: usize) {
+    for c in (0..dim).step_by(LANES) {
+        let mut acc = [[0f32; LANES]; ROWS];
+        for (r, a) in acc.iter_mut().enumerate() {
+            a.copy_from_slice(&o[r * dim + c..r * dim + c + LANES]);
+        }
+        for (vrow, pj) in v.chunks_exact(dim).zip(p.chunks_exact(ROWS)) {
+            // A local copy, as in the convolution's tile: read through the slice, this loop
+            // stayed scalar.
+            let mut vv = [0f32; LANES];
+            vv.copy_from_slice(&vrow[c..c + LANES]);
+            for (a, &pr) in acc.iter_mut().zip(pj) {
+                for (x, &y) in a.iter_mut().zip(&vv) {
+                    *x += pr * y;
+                }
+            }
+        }
+        for (r, a) in acc.iter().enumerate() {
+            o[r * dim + c..r * dim + c + LANES].copy_from_slice(a);
         }
     }
 }
