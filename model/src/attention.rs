@@ -23,7 +23,7 @@ pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, rows: usize) -> Re
     let cpu_f32 = [q, k, v]
         .iter()
         .all(|t| matches!(t.device(), Device::Cpu) && t.dtype() == DType::F32);
-    if untracked && cpu_f32 && m > 0 {
+    if untracked && cpu_f32 && n > 0 && m > 0 && d > 0 {
         let values = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
         let out = flash_attention(
             &values(q)?,

@@ -20,11 +20,12 @@ const KEYS: usize = 256;
 /// Query rows per parallel task.
 const TASK_ROWS: usize = 32;
 
-/// One (sample, head) pair's queries, keys and values, each `[tokens, dim]` row-major.
+/// One (sample, head) pair's keys and values.
 struct Head<'a> {
     /// Keys transposed, `[dim, keys]`: a query row's scores against a block are then
     /// `dim` vectorised multiply-adds over contiguous keys.
     kt: &'a [f32],
+    /// Values, `[keys, dim]`.
     v: &'a [f32],
     keys: usize,
     dim: usize,
@@ -33,7 +34,7 @@ struct Head<'a> {
 /// softmax(scale q k^T) v for `pairs` (sample, head) pairs: `q` is `[pairs, n, dim]`, `k`
 /// and `v` are `[pairs, m, dim]`, the result is `[pairs, n, dim]`. Each output row is the
 /// one of the plain formula up to rounding (the maximum and sum are accumulated block by
-/// block). `m` must be positive.
+/// block). `n`, `m` and `dim` must be positive.
 pub fn flash_attention(
     q: &[f32],
     k: &[f32],
@@ -42,7 +43,8 @@ pub fn flash_attention(
     (n, m, dim): (usize, usize, usize),
     scale: f32,
 ) -> Vec<f32> {
-    debug_assert!(m > 0 && q.len() == pairs * n * dim && k.len() == pairs * m * dim);
+    debug_assert!(n > 0 && m > 0 && dim > 0);
+    debug_assert!(q.len() == pairs * n * dim && k.len() == pairs * m * dim);
     let mut kt = vec![0f32; k.len()];
     kt.par_chunks_mut(m * dim)
         .zip(k.par_chunks(m * dim))
