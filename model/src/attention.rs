@@ -323,6 +323,11 @@ impl SpatialSelfAttention {
 mod tests {
     use super::*;
 
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap();
+        d.max(0).unwrap().to_scalar::<f32>().unwrap()
+    }
+
     #[test]
     fn attention_in_query_chunks_and_in_key_blocks_equal_one_piece() {
         let dev = candle_core::Device::Cpu;
@@ -332,30 +337,12 @@ mod tests {
         let whole = attend_in_query_chunks(&q, &k, &v, 0.35, 37).unwrap();
         for rows in [1, 5, 36] {
             let chunked = attend_in_query_chunks(&q, &k, &v, 0.35, rows).unwrap();
-            let e = (&chunked - &whole)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let e = max_abs_diff(&chunked, &whole);
             assert!(e < 1e-6, "rows {rows}: {e}");
         }
         // Untracked CPU tensors take the key-block kernel.
         let flash = attend(&q, &k, &v, 0.35, 1).unwrap();
-        let e = (&flash - &whole)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let e = max_abs_diff(&flash, &whole);
         assert!(e < 1e-6, "flash attention: {e}");
         // 64 MiB of scores: 6 sample-heads x 10 000 keys leave 279 query rows per chunk.
         assert_eq!(query_rows_per_chunk(6, 10_000), 279);

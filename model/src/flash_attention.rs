@@ -211,6 +211,13 @@ mod tests {
         out
     }
 
+    fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+        a.iter()
+            .zip(b)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max)
+    }
+
     fn noise(len: usize, seed: u32, amplitude: f32) -> Vec<f32> {
         let mut x = seed.wrapping_mul(2_654_435_761).max(1);
         (0..len)
@@ -246,12 +253,7 @@ mod tests {
                     (n, m, d),
                     0.35,
                 );
-                let got = &ours[p * n * d..(p + 1) * n * d];
-                let e = got
-                    .iter()
-                    .zip(&want)
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0f32, f32::max);
+                let e = max_abs_diff(&ours[p * n * d..(p + 1) * n * d], &want);
                 assert!(e < 2e-6, "pairs {pairs} n {n} m {m} d {d}: {e}");
             }
         }
@@ -267,11 +269,7 @@ mod tests {
         let ours = flash_attention(&q, &k, &v, 1, (n, m, d), 1.0);
         let want = reference(&q, &k, &v, (n, m, d), 1.0);
         assert!(ours.iter().all(|x| x.is_finite()));
-        let e = ours
-            .iter()
-            .zip(&want)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
+        let e = max_abs_diff(&ours, &want);
         assert!(e < 1e-5, "{e}");
     }
 }
