@@ -111,8 +111,16 @@ impl Conv2d {
     }
 }
 
+/// Weights of a convolution up to which inference folds the bias into the im2col gemm (a
+/// column of the weight against a row of ones, which saves a broadcast add and its thread
+/// barrier). The folded weight is a copy, kept for the next call: above this size (the
+/// SD2-size UNet's and autoencoder's layers) that copy would double the weights' memory, and
+/// the add costs little next to the gemm.
+const FOLD_BIAS_MAX_WEIGHTS: usize = 1 << 16;
+
 impl Conv2d {
-    /// Inference: [`kernels::im2col`] and one gemm per sample, the bias folded into it.
+    /// Inference: [`kernels::im2col`] and one gemm per sample, the bias folded into it for
+    /// small layers ([`FOLD_BIAS_MAX_WEIGHTS`]).
     fn forward_im2col(&self, x: &Tensor) -> Result<Tensor> {
         let (cout, cin, k, _) = self.weight.dims4()?;
         let (b, _, h, w) = x.dims4()?;
@@ -127,23 +135,27 @@ impl Conv2d {
             padding: self.config.padding,
         };
         let (ho, wo) = shape.out_size();
-        let (weight, rows) = match self.im2col_weight.get() {
-            Some(built) => built.clone(),
-            None => {
-                let taps = cin * k * k;
-                let weight = self.weight.reshape((cout, taps))?;
-                let built = match &self.bias {
-                    Some(bias) => (
-                        Tensor::cat(&[&weight, &bias.reshape((cout, 1))?], 1)?,
-                        taps + 1,
-                    ),
-                    None => (weight, taps),
-                };
-                self.im2col_weight.get_or_init(|| built).clone()
+        let taps = cin * k * k;
+        let fold = self.bias.is_some() && cout * taps <= FOLD_BIAS_MAX_WEIGHTS;
+        let (weight, rows) = if fold {
+            match self.im2col_weight.get() {
+                Some(built) => built.clone(),
+                None => {
+                    let weight = self.weight.reshape((cout, taps))?;
+                    let bias = match &self.bias {
+                        Some(bias) => bias.reshape((cout, 1))?,
+                        None => Tensor::zeros((cout, 1), DType::F32, x.device())?,
+                    };
+                    let built = (Tensor::cat(&[&weight, &bias], 1)?, taps + 1);
+                    self.im2col_weight.get_or_init(|| built).clone()
+                }
             }
+        } else {
+            // A view of the weight itself, not a copy.
+            (self.weight.reshape((cout, taps))?, taps)
         };
         let cols = Tensor::from_vec(
-            kernels::im2col(&values(x)?, shape, self.bias.is_some()),
+            kernels::im2col(&values(x)?, shape, fold),
             (b, rows, ho * wo),
             x.device(),
         )?;
@@ -153,6 +165,10 @@ impl Conv2d {
             .unsqueeze(0)?
             .broadcast_as((b, cout, rows))?
             .matmul(&cols)?;
+        let y = match (&self.bias, fold) {
+            (Some(bias), false) => y.broadcast_add(&bias.reshape((1, cout, 1))?)?,
+            _ => y,
+        };
         Ok(y.reshape((b, cout, ho, wo))?)
     }
 }
@@ -606,7 +622,8 @@ mod tests {
         );
     }
 
-    /// Wide inputs (more taps than the direct kernel takes) go through im2col + gemm.
+    /// Wide inputs (more taps than the direct kernel takes) go through im2col + gemm: the
+    /// bias folded into the gemm, and (96 x 96 x 9 weights) added after it.
     #[test]
     fn im2col_convolution_matches_candle() {
         assert_conv_matches_candle(
@@ -614,6 +631,8 @@ mod tests {
             6,
             &[(3, 1, 1, 10, 8), (3, 2, 1, 8, 10), (3, 2, 0, 9, 7)],
         );
+        const { assert!(96 * 96 * 9 > FOLD_BIAS_MAX_WEIGHTS) };
+        assert_conv_matches_candle(96, 96, &[(3, 1, 1, 6, 5), (3, 2, 1, 7, 6)]);
     }
 
     /// The direct op's gradients against candle's own convolution backward.
