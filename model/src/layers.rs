@@ -601,8 +601,10 @@ mod tests {
                 let ours = Conv2d::new(wt.clone(), bias, cfg).forward(&x).unwrap();
                 let case = format!("k{k} s{stride} p{padding} bias {with_bias}");
                 assert_eq!(ours.dims(), want.dims(), "{case}");
+                // f32 sums of `taps` products of unit normals: the rounding grows with them.
+                let tolerance = 1e-4 * (cin * k * k) as f32 / 200.0;
                 let e = max_abs(&ours, &want);
-                assert!(e < 1e-4, "{case}: {e}");
+                assert!(e < tolerance.max(1e-4), "{case}: {e}");
             }
         }
     }
