@@ -20,7 +20,7 @@ use crate::error::Result;
 use crate::kernels::{self, ConvShape};
 
 /// A contiguous f32 copy of a CPU tensor's values (cheap next to the kernels that read it).
-fn values(t: &Tensor) -> Result<Vec<f32>> {
+pub(crate) fn values(t: &Tensor) -> Result<Vec<f32>> {
     Ok(t.flatten_all()?.to_vec1::<f32>()?)
 }
 
@@ -30,9 +30,10 @@ pub struct Conv2d {
     weight: Tensor,
     bias: Option<Tensor>,
     config: Conv2dConfig,
-    /// `[Cout, Cin*k*k (+1 bias column)]` for the im2col gemm, built on first use. Only
-    /// inference takes that path, where the weight is an untracked (immutable) tensor.
-    im2col_weight: std::sync::OnceLock<(Tensor, usize)>,
+    /// `[Cout, Cin*k*k + 1]`, the weight with the bias as its last column, for the im2col
+    /// gemm of small layers ([`FOLD_BIAS_MAX_WEIGHTS`]), built on first use. Only inference
+    /// takes that path, where the weight is an untracked (immutable) tensor.
+    im2col_weight: std::sync::OnceLock<Tensor>,
 }
 
 impl Conv2d {
@@ -136,23 +137,20 @@ impl Conv2d {
         };
         let (ho, wo) = shape.out_size();
         let taps = cin * k * k;
-        let fold = self.bias.is_some() && cout * taps <= FOLD_BIAS_MAX_WEIGHTS;
-        let (weight, rows) = if fold {
-            match self.im2col_weight.get() {
-                Some(built) => built.clone(),
-                None => {
-                    let weight = self.weight.reshape((cout, taps))?;
-                    let bias = match &self.bias {
-                        Some(bias) => bias.reshape((cout, 1))?,
-                        None => Tensor::zeros((cout, 1), DType::F32, x.device())?,
-                    };
-                    let built = (Tensor::cat(&[&weight, &bias], 1)?, taps + 1);
-                    self.im2col_weight.get_or_init(|| built).clone()
-                }
+        let folded_bias = self
+            .bias
+            .as_ref()
+            .filter(|_| cout * taps <= FOLD_BIAS_MAX_WEIGHTS);
+        let fold = folded_bias.is_some();
+        let (weight, rows) = match (folded_bias, self.im2col_weight.get()) {
+            (Some(_), Some(built)) => (built.clone(), taps + 1),
+            (Some(bias), None) => {
+                let weight = self.weight.reshape((cout, taps))?;
+                let built = Tensor::cat(&[&weight, &bias.reshape((cout, 1))?], 1)?;
+                (self.im2col_weight.get_or_init(|| built).clone(), taps + 1)
             }
-        } else {
             // A view of the weight itself, not a copy.
-            (self.weight.reshape((cout, taps))?, taps)
+            (None, _) => (self.weight.reshape((cout, taps))?, taps),
         };
         let cols = Tensor::from_vec(
             kernels::im2col(&values(x)?, shape, fold),
