@@ -7,7 +7,9 @@ use candle_nn::{linear, linear_no_bias, Linear, VarBuilder};
 use crate::blocks::conv1x1;
 use crate::error::Result;
 use crate::flash_attention::flash_attention;
-use crate::layers::{geglu, group_norm, layer_norm, softmax_scaled_last_dim, GroupNorm, LayerNorm};
+use crate::layers::{
+    geglu, group_norm, layer_norm, softmax_scaled_last_dim, values, GroupNorm, LayerNorm,
+};
 
 /// Bytes of attention scores one chunk of queries may hold (f32, every sample and head).
 pub const SCORE_CHUNK_BYTES: usize = 64 << 20;
@@ -24,7 +26,6 @@ pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, rows: usize) -> Re
         .iter()
         .all(|t| matches!(t.device(), Device::Cpu) && t.dtype() == DType::F32);
     if untracked && cpu_f32 && n > 0 && m > 0 && d > 0 {
-        let values = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
         let out = flash_attention(
             &values(q)?,
             &values(k)?,
