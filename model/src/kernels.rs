@@ -220,22 +220,52 @@ pub(crate) fn mul_add<const FUSED: bool>(a: f32, b: f32, c: f32) -> f32 {
 /// element at a time with bounds checks).
 pub fn im2col(x: &[f32], s: ConvShape, ones_row: bool) -> Vec<f32> {
     let (ho, wo) = s.out_size();
+    let xp = padded_planes(x, s);
+    let per_sample = (s.cin * s.kernel * s.kernel + usize::from(ones_row)) * ho * wo;
+    let mut cols = vec![0f32; s.batch * per_sample];
+    for (b, out) in cols.chunks_exact_mut(per_sample).enumerate() {
+        fill_columns(out, &xp, s, b, 0..ho);
+    }
+    cols
+}
+
+/// Every plane of `x` inside its zero border, as [`im2col_band`] reads them.
+pub fn padded_planes(x: &[f32], s: ConvShape) -> Vec<f32> {
+    zero_padded(x, s, s.width + 2 * s.padding)
+}
+
+/// The im2col columns of output rows `rows` of sample `sample` alone, `[Cin * k * k,
+/// rows.len() * Wo]`, from the planes of [`padded_planes`]: a wide layer at full resolution
+/// convolves band by band, so its columns never exist whole (128 channels at 640x480 would
+/// be 1.4 GB).
+pub fn im2col_band(
+    xp: &[f32],
+    s: ConvShape,
+    sample: usize,
+    rows: std::ops::Range<usize>,
+) -> Vec<f32> {
+    let (_, wo) = s.out_size();
+    let mut cols = vec![0f32; s.cin * s.kernel * s.kernel * rows.len() * wo];
+    fill_columns(&mut cols, xp, s, sample, rows);
+    cols
+}
+
+/// Fills `out`, `[Cin * k * k (+ 1), rows.len() * Wo]`, with the columns of output rows
+/// `rows` of sample `b`, reading the zero-padded planes `xp`; a row past the taps is ones.
+fn fill_columns(out: &mut [f32], xp: &[f32], s: ConvShape, b: usize, rows: std::ops::Range<usize>) {
+    let (_, wo) = s.out_size();
     let (k, st, p) = (s.kernel, s.stride, s.padding);
     let (hp, wp) = (s.height + 2 * p, s.width + 2 * p);
-    let xp = zero_padded(x, s, wp);
-    let n = ho * wo;
-    let rows = s.cin * k * k;
-    let rows_out = rows + usize::from(ones_row);
-    let mut cols = vec![0f32; s.batch * rows_out * n];
-    cols.par_chunks_mut(n).enumerate().for_each(|(i, out)| {
-        let (b, r) = (i / rows_out, i % rows_out);
-        if r == rows {
+    let taps = s.cin * k * k;
+    let n = rows.len() * wo;
+    out.par_chunks_mut(n).enumerate().for_each(|(r, out)| {
+        if r == taps {
             out.fill(1.0);
             return;
         }
         let (ci, ky, kx) = (r / (k * k), (r / k) % k, r % k);
         let plane = &xp[(b * s.cin + ci) * hp * wp..][..hp * wp];
-        for (oy, o) in out.chunks_exact_mut(wo).enumerate() {
+        for (oy, o) in rows.clone().zip(out.chunks_exact_mut(wo)) {
             let line = &plane[(oy * st + ky) * wp + kx..];
             if st == 1 {
                 o.copy_from_slice(&line[..wo]);
@@ -246,7 +276,6 @@ pub fn im2col(x: &[f32], s: ConvShape, ones_row: bool) -> Vec<f32> {
             }
         }
     });
-    cols
 }
 
 /// diffusers' GEGLU over rows of `2 * half` values (`half` >= 1, `h.len()` a multiple of

@@ -137,6 +137,10 @@ impl Conv2d {
         };
         let (ho, wo) = shape.out_size();
         let taps = cin * k * k;
+        let band_rows = IM2COL_BAND_VALUES / (taps * wo).max(1);
+        if b * taps * ho * wo > IM2COL_BAND_VALUES {
+            return self.forward_im2col_bands(x, shape, band_rows.max(1));
+        }
         let folded_bias = self
             .bias
             .as_ref()
@@ -169,7 +173,57 @@ impl Conv2d {
         };
         Ok(y.reshape((b, cout, ho, wo))?)
     }
+
+    /// Inference of a layer whose columns would pass [`IM2COL_BAND_VALUES`]: one gemm per
+    /// band of `band_rows` output rows, each written into its place in the output with the
+    /// bias added, so that neither the whole columns nor a second output copy exist.
+    fn forward_im2col_bands(&self, x: &Tensor, s: ConvShape, band_rows: usize) -> Result<Tensor> {
+        let (ho, wo) = s.out_size();
+        let taps = s.cin * s.kernel * s.kernel;
+        let weight = self.weight.reshape((s.cout, taps))?;
+        let bias = match &self.bias {
+            Some(b) => values(b)?,
+            None => vec![0.0; s.cout],
+        };
+        let xp = kernels::padded_planes(&values(x)?, s);
+        let plane = ho * wo;
+        let mut out = vec![0f32; s.batch * s.cout * plane];
+        for sample in 0..s.batch {
+            let mut oy = 0;
+            while oy < ho {
+                let rows = oy..(oy + band_rows).min(ho);
+                let n = rows.len() * wo;
+                let cols = Tensor::from_vec(
+                    kernels::im2col_band(&xp, s, sample, rows.clone()),
+                    (taps, n),
+                    x.device(),
+                )?;
+                let y = values(&weight.matmul(&cols)?)?;
+                let first = sample * s.cout * plane + rows.start * wo;
+                for ((dst, src), &b) in out[first..]
+                    .chunks_mut(plane)
+                    .zip(y.chunks_exact(n))
+                    .zip(&bias)
+                {
+                    for (d, &v) in dst[..n].iter_mut().zip(src) {
+                        *d = v + b;
+                    }
+                }
+                oy = rows.end;
+            }
+        }
+        Ok(Tensor::from_vec(
+            out,
+            (s.batch, s.cout, ho, wo),
+            x.device(),
+        )?)
+    }
 }
+
+/// Values of im2col columns above which a convolution runs in bands of output rows (16 MiB
+/// of f32): the columns are `Cin * k * k` times the input, 1.4 GB for one 128-channel layer
+/// at 640x480, and a band of this size still gives the gemm thousands of columns.
+const IM2COL_BAND_VALUES: usize = 1 << 22;
 
 /// The direct convolution as a candle op with its own backward ([`kernels`]).
 struct DirectConv {
@@ -580,6 +634,15 @@ mod tests {
         cout: usize,
         cases: &[(usize, usize, usize, usize, usize)],
     ) {
+        assert_conv_runs_like_candle(cin, cout, cases, &|c, x| c.forward(x).unwrap());
+    }
+
+    fn assert_conv_runs_like_candle(
+        cin: usize,
+        cout: usize,
+        cases: &[(usize, usize, usize, usize, usize)],
+        run: &dyn Fn(&Conv2d, &Tensor) -> Tensor,
+    ) {
         let dev = Device::Cpu;
         for &(k, stride, padding, h, w) in cases {
             let x = Tensor::randn(0f32, 1., (2, cin, h, w), &dev).unwrap();
@@ -596,7 +659,7 @@ mod tests {
                 .unwrap();
             for (bias, want) in [(Some(b.clone()), biased), (None, plain)] {
                 let with_bias = bias.is_some();
-                let ours = Conv2d::new(wt.clone(), bias, cfg).forward(&x).unwrap();
+                let ours = run(&Conv2d::new(wt.clone(), bias, cfg), &x);
                 let case = format!("k{k} s{stride} p{padding} bias {with_bias}");
                 assert_eq!(ours.dims(), want.dims(), "{case}");
                 // f32 sums of `taps` products of unit normals: the rounding grows with them.
@@ -633,6 +696,30 @@ mod tests {
         );
         const { assert!(96 * 96 * 9 > FOLD_BIAS_MAX_WEIGHTS) };
         assert_conv_matches_candle(96, 96, &[(3, 1, 1, 6, 5), (3, 2, 1, 7, 6)]);
+    }
+
+    /// Columns past [`IM2COL_BAND_VALUES`] go band by band: through `forward` (one band per
+    /// sample here) and with bands of 3 rows that do not divide the output's height.
+    #[test]
+    fn banded_im2col_convolution_matches_candle() {
+        const { assert!(2 * 32 * 9 * 100 * 80 > IM2COL_BAND_VALUES) };
+        assert_conv_matches_candle(32, 8, &[(3, 1, 1, 100, 80)]);
+        let cases = [(3, 1, 1, 10, 8), (3, 2, 1, 11, 10), (3, 2, 0, 9, 7)];
+        assert_conv_runs_like_candle(20, 6, &cases, &|c, x| {
+            let (_, cin, h, w) = x.dims4().unwrap();
+            let (cout, _, k, _) = c.weight.dims4().unwrap();
+            let shape = ConvShape {
+                batch: 2,
+                cin,
+                cout,
+                height: h,
+                width: w,
+                kernel: k,
+                stride: c.config.stride,
+                padding: c.config.padding,
+            };
+            c.forward_im2col_bands(x, shape, 3).unwrap()
+        });
     }
 
     /// The direct op's gradients against candle's own convolution backward.
