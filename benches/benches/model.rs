@@ -1,10 +1,12 @@
 //! The model's CPU kernels at the sizes the embedded model runs them, and whole predictions of
 //! the embedded model. `cargo bench -p didsee-benches --bench model`.
 
-use candle_core::Device;
+use candle_core::{Device, Tensor};
+use candle_nn::Conv2dConfig;
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion};
 use didsee_model::flash_attention::flash_attention;
 use didsee_model::kernels::{conv2d, softmax_rows, ConvShape};
+use didsee_model::layers::Conv2d;
 use didsee_model::{DidSee, FrameInput, LoadOptions};
 
 /// Deterministic values in [-1, 1].
@@ -33,6 +35,30 @@ fn kernels(c: &mut Criterion) {
         group.bench_function(
             BenchmarkId::new("conv2d_3x3", format!("{channels}ch_{w}x{h}")),
             |b| b.iter(|| conv2d(black_box(&x), &weight, None, s)),
+        );
+    }
+    // SD2-size layers (im2col + gemm): the autoencoder's 128 channels at 320x240 and the
+    // UNet's 320 channels at 1/8 of a 640x480 frame.
+    group.sample_size(10);
+    for (channels, w, h) in [(128, 320, 240), (320, 80, 60)] {
+        let layer = Conv2d::new(
+            Tensor::from_vec(
+                values(channels * channels * 9),
+                (channels, channels, 3, 3),
+                &Device::Cpu,
+            )
+            .expect("weight"),
+            Some(Tensor::from_vec(values(channels), channels, &Device::Cpu).expect("bias")),
+            Conv2dConfig {
+                padding: 1,
+                ..Default::default()
+            },
+        );
+        let x = Tensor::from_vec(values(channels * w * h), (1, channels, h, w), &Device::Cpu)
+            .expect("input");
+        group.bench_function(
+            BenchmarkId::new("conv2d_3x3_layer", format!("{channels}ch_{w}x{h}")),
+            |b| b.iter(|| layer.forward(black_box(&x))),
         );
     }
     // Cross-task attention at 1/16 of a 640x480 frame: 2 samples x 4 heads, 1200 queries,
