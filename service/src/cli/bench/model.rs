@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Result};
 use candle_core::Device;
 use clap::Args;
-use didsee_model::{DidSee, FrameInput, LoadOptions, StageTimes};
+use didsee_model::{DidSee, FrameInput, LoadOptions};
 
 #[derive(Args, Debug)]
 pub struct ModelArgs {
@@ -24,7 +24,8 @@ pub struct ModelArgs {
     /// Requests per call (repeatable); default 1 and 2.
     #[arg(long)]
     batch: Vec<usize>,
-    /// Timed calls per batch size, after one untimed warm-up call.
+    /// Timed calls per batch size, after one untimed warm-up call; each stage reports its
+    /// median.
     #[arg(long, default_value_t = 3)]
     repeats: usize,
     /// Also decode the semantic branch (as a request with a class map would).
@@ -100,29 +101,42 @@ pub fn run(a: ModelArgs) -> Result<()> {
         };
         let frames = vec![frame; b];
         model.predict(&frames, a.semantic)?;
-        let mut sum = StageTimes::default();
-        let mut total = Duration::ZERO;
+        let mut calls = Vec::with_capacity(a.repeats.max(1));
         for _ in 0..a.repeats.max(1) {
             let t = Instant::now();
             let (_, st) = model.predict(&frames, a.semantic)?;
-            total += t.elapsed();
-            sum.preprocess += st.preprocess;
-            sum.encode += st.encode;
-            sum.unet += st.unet;
-            sum.decode += st.decode;
+            calls.push((st, t.elapsed()));
         }
-        let r = a.repeats.max(1) as u32;
+        let per_call = median(calls.iter().map(|c| c.1));
         println!(
             "| {b} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |",
-            ms(sum.preprocess / r),
-            ms(sum.encode / r),
-            ms(sum.unet / r),
-            ms(sum.decode / r),
-            ms(total / r),
-            ms(total / r) / b as f64
+            ms(median(calls.iter().map(|c| c.0.preprocess))),
+            ms(median(calls.iter().map(|c| c.0.encode))),
+            ms(median(calls.iter().map(|c| c.0.unet))),
+            ms(median(calls.iter().map(|c| c.0.decode))),
+            ms(per_call),
+            ms(per_call) / b as f64
         );
     }
+    match peak_rss_kb() {
+        Some(kb) => println!("peak RSS of this process: {kb} kB"),
+        None => println!("peak RSS of this process: unknown (no /proc/self/status)"),
+    }
     Ok(())
+}
+
+/// The middle value (the upper one of an even count), as the PyTorch peer script reports.
+fn median(times: impl Iterator<Item = Duration>) -> Duration {
+    let mut v: Vec<Duration> = times.collect();
+    v.sort();
+    v.get(v.len() / 2).copied().unwrap_or_default()
+}
+
+/// The process's peak resident set (`VmHWM`, Linux), model weights included.
+fn peak_rss_kb() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
 }
 
 fn rayon_threads() -> usize {
