@@ -9,6 +9,8 @@
 //! Forward only: [`crate::attention::attend`] uses it when no gradient is being recorded.
 
 use multiversion::multiversion;
+#[cfg(target_arch = "x86_64")]
+use pulp::{f32x8, x86::V3};
 use rayon::prelude::*;
 
 use crate::kernels::{exp, sum8};
@@ -94,16 +96,9 @@ fn query_rows(head: &Head, q: &[f32], o: &mut [f32], scale: f32) {
         let mut sum = [0f32; ROWS];
         for j0 in (0..head.keys).step_by(KEYS) {
             let kb = KEYS.min(head.keys - j0);
+            block_scores(head, &qs[..rows * dim], j0, kb, &mut scores);
             for r in 0..rows {
                 let s = &mut scores[r * KEYS..r * KEYS + kb];
-                s.fill(0.0);
-                for d in 0..dim {
-                    let qd = qs[r * dim + d];
-                    let kt = &head.kt[d * head.keys + j0..d * head.keys + j0 + kb];
-                    for (s, &k) in s.iter_mut().zip(kt) {
-                        *s += qd * k;
-                    }
-                }
                 let block_max = s.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
                 let new_max = max[r].max(block_max);
                 // The first block: exp(-inf) is 0 here (clamped to e^-87), and so are the
@@ -142,6 +137,62 @@ fn query_rows(head: &Head, q: &[f32], o: &mut [f32], scale: f32) {
             for x in &mut o[r * dim..(r + 1) * dim] {
                 *x *= inv;
             }
+        }
+    }
+}
+
+/// Keys per register tile of `block_scores_tiled`: two 8-lane vectors per query row.
+const SCORE_KEYS: usize = 16;
+
+/// `scores[r * KEYS + j] = q[r] . k[j0 + j]` for the rows of `qs` (`[rows, dim]`, already
+/// scaled) and the `kb` keys of the block at `j0`.
+fn block_scores(head: &Head, qs: &[f32], j0: usize, kb: usize, scores: &mut [f32]) {
+    let rows = qs.len() / head.dim;
+    #[cfg(target_arch = "x86_64")]
+    if rows == ROWS && kb.is_multiple_of(SCORE_KEYS) {
+        if let Some(simd) = V3::try_new() {
+            return simd.vectorize(|| block_scores_tiled(simd, head, qs, j0, kb, scores));
+        }
+    }
+    let dim = head.dim;
+    for r in 0..rows {
+        let s = &mut scores[r * KEYS..r * KEYS + kb];
+        s.fill(0.0);
+        for d in 0..dim {
+            let qd = qs[r * dim + d];
+            let kt = &head.kt[d * head.keys + j0..d * head.keys + j0 + kb];
+            for (s, &k) in s.iter_mut().zip(kt) {
+                *s += qd * k;
+            }
+        }
+    }
+}
+
+/// [`block_scores`] for [`ROWS`] rows in a [`ROWS`] x [`SCORE_KEYS`] tile of AVX2 registers:
+/// each loaded piece of the transposed keys serves every row, and the scores are stored once
+/// instead of once per head dimension. LLVM left the same tile, written as arrays, partly
+/// scalar (docs/measurements.md).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn block_scores_tiled(simd: V3, head: &Head, qs: &[f32], j0: usize, kb: usize, scores: &mut [f32]) {
+    let dim = head.dim;
+    for j in (0..kb).step_by(SCORE_KEYS) {
+        let mut acc = [[simd.splat_f32x8(0.0); 2]; ROWS];
+        for d in 0..dim {
+            let at = d * head.keys + j0 + j;
+            let (keys, _) = head.kt[at..at + SCORE_KEYS].as_chunks::<8>();
+            let (k0, k1): (f32x8, f32x8) = (pulp::cast(keys[0]), pulp::cast(keys[1]));
+            for (r, a) in acc.iter_mut().enumerate() {
+                let q = simd.splat_f32x8(qs[r * dim + d]);
+                a[0] = simd.mul_add_f32x8(q, k0, a[0]);
+                a[1] = simd.mul_add_f32x8(q, k1, a[1]);
+            }
+        }
+        for (r, a) in acc.iter().enumerate() {
+            let out = &mut scores[r * KEYS + j..r * KEYS + j + SCORE_KEYS];
+            let (out, _) = out.as_chunks_mut::<8>();
+            out[0] = pulp::cast(a[0]);
+            out[1] = pulp::cast(a[1]);
         }
     }
 }
@@ -239,6 +290,7 @@ mod tests {
             (1, 70, 256, 32),
             (3, 5, 600, 64),
             (1, 33, 257, 8),
+            (2, 40, 528, 16),
             (1, 1, 1, 3),
         ] {
             let q = noise(pairs * n * d, 1, 2.0);
