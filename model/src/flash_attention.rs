@@ -114,6 +114,9 @@ fn query_rows(head: &Head, q: &[f32], o: &mut [f32], scale: f32) {
                 }
             }
             let v = &head.v[j0 * dim..(j0 + kb) * dim];
+            if rows == ROWS && add_values_simd(o, &scores, v, dim) {
+                continue;
+            }
             if rows == ROWS && dim.is_multiple_of(LANES) {
                 for j in 0..kb {
                     for r in 0..ROWS {
@@ -193,6 +196,48 @@ fn block_scores_tiled(simd: V3, head: &Head, qs: &[f32], j0: usize, kb: usize, s
             let (out, _) = out.as_chunks_mut::<8>();
             out[0] = pulp::cast(a[0]);
             out[1] = pulp::cast(a[1]);
+        }
+    }
+}
+
+/// `o[r] += sum over the block's keys j of scores[r * KEYS + j] v[j]` for the [`ROWS`] rows
+/// of `o` in AVX2 registers, when the CPU has them and `dim` is a multiple of 16 (else
+/// false, nothing done): a [`ROWS`] x 16 tile of the output takes each value row's two loads
+/// for four rows.
+fn add_values_simd(o: &mut [f32], scores: &[f32], v: &[f32], dim: usize) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if dim.is_multiple_of(16) {
+        if let Some(simd) = V3::try_new() {
+            simd.vectorize(|| add_values_tiled_v3(simd, o, scores, v, dim));
+            return true;
+        }
+    }
+    let _ = (o, scores, v, dim);
+    false
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn add_values_tiled_v3(simd: V3, o: &mut [f32], scores: &[f32], v: &[f32], dim: usize) {
+    for c in (0..dim).step_by(16) {
+        let mut acc = [[simd.splat_f32x8(0.0); 2]; ROWS];
+        for (r, a) in acc.iter_mut().enumerate() {
+            let (piece, _) = o[r * dim + c..r * dim + c + 16].as_chunks::<8>();
+            *a = [pulp::cast(piece[0]), pulp::cast(piece[1])];
+        }
+        for (j, vrow) in v.chunks_exact(dim).enumerate() {
+            let (piece, _) = vrow[c..c + 16].as_chunks::<8>();
+            let (v0, v1): (f32x8, f32x8) = (pulp::cast(piece[0]), pulp::cast(piece[1]));
+            for (r, a) in acc.iter_mut().enumerate() {
+                let p = simd.splat_f32x8(scores[r * KEYS + j]);
+                a[0] = simd.mul_add_f32x8(p, v0, a[0]);
+                a[1] = simd.mul_add_f32x8(p, v1, a[1]);
+            }
+        }
+        for (r, a) in acc.iter().enumerate() {
+            let (piece, _) = o[r * dim + c..r * dim + c + 16].as_chunks_mut::<8>();
+            piece[0] = pulp::cast(a[0]);
+            piece[1] = pulp::cast(a[1]);
         }
     }
 }
