@@ -212,6 +212,7 @@ fn add_values_simd(o: &mut [f32], scores: &[f32], v: &[f32], dim: usize) -> bool
             return true;
         }
     }
+    // Without AVX2, for other widths and on other architectures the caller's loops run.
     let _ = (o, scores, v, dim);
     false
 }
