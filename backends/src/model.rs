@@ -23,7 +23,9 @@ pub struct ModelBackend {
     fusion: FusionSettings,
 }
 
-fn device(name: Option<&str>) -> Result<Device, BackendError> {
+/// The candle device of `--device`: `cpu` (the default), or `cuda` in a binary built with the
+/// `cuda` feature.
+pub fn device(name: Option<&str>) -> Result<Device, BackendError> {
     match name.unwrap_or("cpu") {
         "cpu" => Ok(Device::Cpu),
         "cuda" => {

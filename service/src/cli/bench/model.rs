@@ -31,7 +31,49 @@ pub struct ModelArgs {
     /// Also decode the semantic branch (as a request with a class map would).
     #[arg(long)]
     semantic: bool,
+    /// Where the model runs: cpu, or cuda (a binary built with `--features cuda`). On cuda
+    /// the per-stage times include waits for earlier stages' kernels; the per-call time is
+    /// exact (the answer is copied back to the host).
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Also run the same frame once on the CPU (the path the parity tests check against
+    /// diffusers), print the largest depth difference and the class map's disagreements, and
+    /// fail when the depth differs by more than 1e-4 of the range.
+    #[arg(long, conflicts_with = "random_sd2")]
+    compare_cpu: bool,
 }
+
+/// The model of the arguments on `device`, and its name for the report.
+fn load(a: &ModelArgs, device: &Device) -> Result<(DidSee, String)> {
+    Ok(if a.random_sd2 {
+        (
+            didsee_model::sd2::random_sd2(device)?,
+            "SD2-size DidSee, random weights".to_string(),
+        )
+    } else if let Some(dir) = &a.model {
+        (
+            DidSee::load(dir, device, &LoadOptions::default())?,
+            dir.display().to_string(),
+        )
+    } else {
+        (
+            DidSee::load_from(
+                didsee_backends::embedded::source(),
+                device,
+                &LoadOptions::default(),
+                None,
+            )?,
+            "the embedded default model".to_string(),
+        )
+    })
+}
+
+/// The benchmark frame's depth range (its depth lies in 0.5-1.14 m).
+const FRAME_RANGE_M: [f32; 2] = [0.3, 1.5];
+const RANGE_M: f32 = FRAME_RANGE_M[1] - FRAME_RANGE_M[0];
+/// `--compare-cpu` fails above this share of the range, the parity tests' tolerance against
+/// diffusers.
+const CPU_AGREEMENT: f32 = 1e-4;
 
 fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
@@ -45,37 +87,18 @@ pub fn run(a: ModelArgs) -> Result<()> {
             a.height
         );
     }
-    let device = Device::Cpu;
+    let device = didsee_backends::model::device(Some(&a.device))?;
     let t = Instant::now();
-    let (model, name) = if a.random_sd2 {
-        (
-            didsee_model::sd2::random_sd2(&device)?,
-            "SD2-size DidSee, random weights".to_string(),
-        )
-    } else if let Some(dir) = &a.model {
-        (
-            DidSee::load(dir, &device, &LoadOptions::default())?,
-            dir.display().to_string(),
-        )
-    } else {
-        (
-            DidSee::load_from(
-                didsee_backends::embedded::source(),
-                &device,
-                &LoadOptions::default(),
-                None,
-            )?,
-            "the embedded default model".to_string(),
-        )
-    };
+    let (model, name) = load(&a, &device)?;
     println!(
         "model: {name} (built in {:.1} s)",
         t.elapsed().as_secs_f64()
     );
     println!(
-        "input: {}x{} RGB-D, 1 step, CPU, {} threads",
+        "input: {}x{} RGB-D, 1 step, {}, {} CPU threads",
         a.width,
         a.height,
+        a.device,
         rayon_threads()
     );
     let batches = if a.batch.is_empty() {
@@ -97,7 +120,7 @@ pub fn run(a: ModelArgs) -> Result<()> {
             height: a.height,
             rgb: &rgb,
             depth_m: &depth,
-            range_m: [0.3, 1.5],
+            range_m: FRAME_RANGE_M,
         };
         let frames = vec![frame; b];
         model.predict(&frames, a.semantic)?;
@@ -117,6 +140,46 @@ pub fn run(a: ModelArgs) -> Result<()> {
             ms(per_call),
             ms(per_call) / b as f64
         );
+    }
+    if a.compare_cpu {
+        let frame = FrameInput {
+            width: a.width,
+            height: a.height,
+            rgb: &rgb,
+            depth_m: &depth,
+            range_m: FRAME_RANGE_M,
+        };
+        let (on_cpu, _) = load(&a, &Device::Cpu)?;
+        let (theirs, _) = model.predict(std::slice::from_ref(&frame), true)?;
+        let (ours, _) = on_cpu.predict(std::slice::from_ref(&frame), true)?;
+        let (Some(here), Some(cpu)) = (theirs.first(), ours.first()) else {
+            bail!("the model returned no frame");
+        };
+        let worst = here
+            .depth_m
+            .iter()
+            .zip(&cpu.depth_m)
+            .map(|(x, y)| match (x.is_nan(), y.is_nan()) {
+                (false, false) => (x - y).abs(),
+                (true, true) => 0.0,
+                _ => f32::INFINITY,
+            })
+            .fold(0f32, f32::max);
+        let classes = match (&here.class_map, &cpu.class_map) {
+            (Some(x), Some(y)) => x.iter().zip(y).filter(|(x, y)| x != y).count(),
+            _ => 0,
+        };
+        println!(
+            "against the CPU: largest depth difference {worst:.2e} m ({:.2e} of the {RANGE_M} m range) over {} pixels; class map differs at {classes} pixels",
+            worst / RANGE_M,
+            here.depth_m.len()
+        );
+        if worst > CPU_AGREEMENT * RANGE_M {
+            bail!(
+                "--compare-cpu: the {} depth is more than {CPU_AGREEMENT:e} of the range from the CPU's",
+                a.device
+            );
+        }
     }
     match peak_rss_kb() {
         Some(kb) => println!("peak RSS of this process: {kb} kB"),
