@@ -111,17 +111,17 @@ pub fn run(a: ModelArgs) -> Result<()> {
     let depth: Vec<f32> = (0..n).map(|i| 0.5 + (i % 640) as f32 / 1000.0).collect();
     println!("| batch | preprocess (ms) | VAE encode (ms) | UNet (ms) | VAE decode (ms) | per call (ms) | per request (ms) |");
     println!("|---|---|---|---|---|---|---|");
+    let frame = FrameInput {
+        width: a.width,
+        height: a.height,
+        rgb: &rgb,
+        depth_m: &depth,
+        range_m: FRAME_RANGE_M,
+    };
     for &b in &batches {
         if b == 0 {
             bail!("--batch 0: must be at least 1");
         }
-        let frame = FrameInput {
-            width: a.width,
-            height: a.height,
-            rgb: &rgb,
-            depth_m: &depth,
-            range_m: FRAME_RANGE_M,
-        };
         let frames = vec![frame; b];
         model.predict(&frames, a.semantic)?;
         let mut calls = Vec::with_capacity(a.repeats.max(1));
@@ -142,48 +142,47 @@ pub fn run(a: ModelArgs) -> Result<()> {
         );
     }
     if a.compare_cpu {
-        let frame = FrameInput {
-            width: a.width,
-            height: a.height,
-            rgb: &rgb,
-            depth_m: &depth,
-            range_m: FRAME_RANGE_M,
-        };
-        let (on_cpu, _) = load(&a, &Device::Cpu)?;
-        let (theirs, _) = model.predict(std::slice::from_ref(&frame), true)?;
-        let (ours, _) = on_cpu.predict(std::slice::from_ref(&frame), true)?;
-        let (Some(here), Some(cpu)) = (theirs.first(), ours.first()) else {
-            bail!("the model returned no frame");
-        };
-        let worst = here
-            .depth_m
-            .iter()
-            .zip(&cpu.depth_m)
-            .map(|(x, y)| match (x.is_nan(), y.is_nan()) {
-                (false, false) => (x - y).abs(),
-                (true, true) => 0.0,
-                _ => f32::INFINITY,
-            })
-            .fold(0f32, f32::max);
-        let classes = match (&here.class_map, &cpu.class_map) {
-            (Some(x), Some(y)) => x.iter().zip(y).filter(|(x, y)| x != y).count(),
-            _ => 0,
-        };
-        println!(
-            "against the CPU: largest depth difference {worst:.2e} m ({:.2e} of the {RANGE_M} m range) over {} pixels; class map differs at {classes} pixels",
-            worst / RANGE_M,
-            here.depth_m.len()
-        );
-        if worst > CPU_AGREEMENT * RANGE_M {
-            bail!(
-                "--compare-cpu: the {} depth is more than {CPU_AGREEMENT:e} of the range from the CPU's",
-                a.device
-            );
-        }
+        compare_with_cpu(&a, &model, &frame)?;
     }
     match peak_rss_kb() {
         Some(kb) => println!("peak RSS of this process: {kb} kB"),
         None => println!("peak RSS of this process: unknown (no /proc/self/status)"),
+    }
+    Ok(())
+}
+
+/// `--compare-cpu`: `frame` through `model` and through the same model on the CPU.
+fn compare_with_cpu(a: &ModelArgs, model: &DidSee, frame: &FrameInput) -> Result<()> {
+    let (on_cpu, _) = load(a, &Device::Cpu)?;
+    let (device_out, _) = model.predict(std::slice::from_ref(frame), true)?;
+    let (cpu_out, _) = on_cpu.predict(std::slice::from_ref(frame), true)?;
+    let (Some(here), Some(cpu)) = (device_out.first(), cpu_out.first()) else {
+        bail!("the model returned no frame");
+    };
+    let worst = here
+        .depth_m
+        .iter()
+        .zip(&cpu.depth_m)
+        .map(|(x, y)| match (x.is_nan(), y.is_nan()) {
+            (false, false) => (x - y).abs(),
+            (true, true) => 0.0,
+            _ => f32::INFINITY,
+        })
+        .fold(0f32, f32::max);
+    let classes = match (&here.class_map, &cpu.class_map) {
+        (Some(x), Some(y)) => x.iter().zip(y).filter(|(x, y)| x != y).count(),
+        _ => 0,
+    };
+    println!(
+        "against the CPU: largest depth difference {worst:.2e} m ({:.2e} of the {RANGE_M} m range) over {} pixels; class map differs at {classes} pixels",
+        worst / RANGE_M,
+        here.depth_m.len()
+    );
+    if worst > CPU_AGREEMENT * RANGE_M {
+        bail!(
+            "--compare-cpu: the {} depth is more than {CPU_AGREEMENT:e} of the range from the CPU's",
+            a.device
+        );
     }
     Ok(())
 }
