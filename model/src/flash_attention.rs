@@ -145,6 +145,7 @@ fn query_rows(head: &Head, q: &[f32], o: &mut [f32], scale: f32) {
 }
 
 /// Keys per register tile of `block_scores_tiled`: two 8-lane vectors per query row.
+#[cfg(target_arch = "x86_64")]
 const SCORE_KEYS: usize = 16;
 
 /// `scores[r * KEYS + j] = q[r] . k[j0 + j]` for the rows of `qs` (`[rows, dim]`, already
