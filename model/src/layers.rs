@@ -137,9 +137,9 @@ impl Conv2d {
         };
         let (ho, wo) = shape.out_size();
         let taps = cin * k * k;
-        let band_rows = IM2COL_BAND_VALUES / (taps * wo).max(1);
         if b * taps * ho * wo > IM2COL_BAND_VALUES {
-            return self.forward_im2col_bands(x, shape, band_rows.max(1));
+            let band_rows = (IM2COL_BAND_VALUES / (taps * wo).max(1)).max(1);
+            return self.forward_im2col_bands(x, shape, band_rows);
         }
         let folded_bias = self
             .bias
