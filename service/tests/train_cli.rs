@@ -308,4 +308,49 @@ fn synth_train_vae_init_train_and_resume_make_a_servable_model() {
     )
     .unwrap();
     assert_eq!(m.tasks(), 1);
+
+    // Losses against the encoder's latents: logged as such, refused with the pixel-only term.
+    let latent_run = t.join("latent-run");
+    let latent = |extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "--data",
+            p(&data),
+            "--init",
+            p(&init),
+            "--out",
+            p(&latent_run),
+            "--steps",
+            "2",
+            "--batch",
+            "2",
+            "--crop",
+            "64x64",
+        ];
+        args.extend(extra);
+        didsee(&args)
+    };
+    let o = latent(&["--loss-space", "latent", "--object-rmse-weight", "1"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--loss-space latent"), "{err}");
+    let o = latent(&["--loss-space", "decoded"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("pixel") && err.contains("latent"), "{err}");
+    let o = latent(&["--loss-space", "latent"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for e in log_lines(&latent_run) {
+        for key in ["latent_depth_l1", "latent_semantic_l1"] {
+            assert!(
+                e[key].as_f64().is_some_and(|v| v.is_finite() && v > 0.0),
+                "{key}: {e}"
+            );
+        }
+    }
+    didsee_model::DidSee::load(
+        &latent_run.join("model"),
+        &candle_core::Device::Cpu,
+        &Default::default(),
+    )
+    .unwrap();
 }

@@ -9,6 +9,7 @@ use didsee_model::folder::ModelSource;
 use didsee_model::pipeline::LoadOptions;
 use didsee_model::train::named_vars;
 use didsee_model::train::optim::AdamW;
+pub use didsee_model::train::unet::LossSpace;
 use didsee_model::train::unet::UNetTrainer;
 use didsee_proto::DepthRange;
 
@@ -39,6 +40,8 @@ pub struct UNetConfig {
     pub object_crops: f32,
     /// What the UNet learns: the paper's single step, or the ablation's diffusion baseline.
     pub objective: Objective,
+    /// Where the single-step losses are measured (the paper: pixel).
+    pub loss_space: LossSpace,
     /// Without the semantic enhancer (no task switcher, no cross-task attention).
     pub depth_only: bool,
     /// The zero-terminal-SNR rescale on or off; `None`: the start folder's.
@@ -156,6 +159,17 @@ impl TrainTask for UNetTask {
                     .diffusion_losses(&batch, &timesteps, &mut noise)?
             }
         };
+        if self.trainer.loss_space == LossSpace::Latent {
+            let (depth, semantic) = (f64::from(l.depth), f64::from(l.semantic));
+            return Ok(MicroBatch {
+                grads: l.total.backward()?,
+                losses: vec![
+                    ("loss", depth + self.semantic_weight * semantic),
+                    ("latent_depth_l1", depth),
+                    ("latent_semantic_l1", semantic),
+                ],
+            });
+        }
         if self.objective == Objective::Diffusion {
             let v = f64::from(l.depth);
             return Ok(MicroBatch {
@@ -187,6 +201,14 @@ impl TrainTask for UNetTask {
         let get = |k| l.iter().find(|(n, _)| *n == k).map_or(0.0, |(_, v)| *v);
         if self.objective == Objective::Diffusion {
             return format!("v MSE {:.4}", get("v_mse"));
+        }
+        if self.trainer.loss_space == LossSpace::Latent {
+            return format!(
+                "loss {:.4} (latent depth {:.4}, semantic {:.4})",
+                get("loss"),
+                get("latent_depth_l1"),
+                get("latent_semantic_l1")
+            );
         }
         format!(
             "loss {:.4} (depth {:.1} mm, semantic {:.3})",
@@ -247,6 +269,15 @@ pub fn train_unet(cfg: &LoopConfig, unet: &UNetConfig) -> Result<PathBuf, LabErr
     }
     trainer.semantic_weight = unet.semantic_weight;
     trainer.object_rmse_weight = unet.object_rmse_weight;
+    trainer.loss_space = unet.loss_space;
+    if unet.loss_space == LossSpace::Latent
+        && (unet.objective != Objective::SingleStep || unet.object_rmse_weight > 0.0)
+    {
+        return Err(LabError::Options(
+            "--loss-space latent: the single-step objective only, without --object-rmse-weight"
+                .into(),
+        ));
+    }
     let [lo, hi] = trainer.model.config.default_range_m;
     let range = DepthRange {
         min_m: lo,

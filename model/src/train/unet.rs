@@ -5,6 +5,10 @@
 //! [`UNetTrainer::diffusion_losses`] is the ablation's baseline instead: standard
 //! multi-step diffusion training (a random timestep, v-prediction, MSE in latent space).
 //!
+//! [`LossSpace::Latent`] measures the single-step losses against the frozen encoder's latents
+//! of the ground truth instead of decoding: no decoder in the graph, so a step costs a
+//! fraction of the paper's, for a first stage that teaches the class map with many steps.
+//!
 //! One optional term goes beyond the paper: the per-image RMSE of depth on transparent and
 //! specular pixels ([`UNetTrainer::object_rmse_weight`], 0 by default). L1 pulls a prediction
 //! to the median of what the model cannot tell apart (on a transparent object: the object or
@@ -40,6 +44,30 @@ pub struct DepthBatch {
     pub object_mask: Tensor,
 }
 
+/// Where the single-step losses are measured (`didsee train --loss-space`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum LossSpace {
+    /// The paper's: x0 decoded through the frozen VAE, L1 on the pixels.
+    #[default]
+    Pixel,
+    /// L1 between x0 and the encoder's latents of the ground-truth depth and palette image,
+    /// each latent cell weighted by the mean of its pixels' loss weights. The decoder's
+    /// floor is not part of what is learnt, and the object RMSE term is not available.
+    Latent,
+}
+
+impl LossSpace {
+    pub const ALLOWED: &'static str = "pixel, latent";
+
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "pixel" => Some(Self::Pixel),
+            "latent" => Some(Self::Latent),
+            _ => None,
+        }
+    }
+}
+
 /// Losses of one batch: `total` carries the graph, the parts are for the log.
 pub struct StepLosses {
     pub total: Tensor,
@@ -57,6 +85,8 @@ pub struct UNetTrainer {
     pub semantic_weight: f64,
     /// Weight of the per-image object RMSE term (the paper: 0, no such term).
     pub object_rmse_weight: f64,
+    /// Pixel space (the paper) or latent space.
+    pub loss_space: LossSpace,
 }
 
 impl UNetTrainer {
@@ -73,10 +103,14 @@ impl UNetTrainer {
             varmap,
             semantic_weight: 0.1,
             object_rmse_weight: 0.0,
+            loss_space: LossSpace::Pixel,
         })
     }
 
     pub fn losses(&self, batch: &DepthBatch) -> Result<StepLosses> {
+        if self.loss_space == LossSpace::Latent {
+            return self.latent_losses(batch);
+        }
         let n = batch.rgb.dim(0)?;
         // The VAE encoder is frozen and its inputs are data: no graph to record.
         // Crops are padded as inference pads frames, so a context border is trained with.
@@ -111,6 +145,50 @@ impl UNetTrainer {
             depth,
             semantic,
             object_rmse,
+        })
+    }
+
+    /// [`LossSpace::Latent`]: `depth` and `semantic` are latent L1s, `object_rmse` is 0.
+    fn latent_losses(&self, batch: &DepthBatch) -> Result<StepLosses> {
+        let n = batch.rgb.dim(0)?;
+        // The latent needs some depth where the ground truth is invalid; its weight there is 0.
+        let valid = batch.depth_valid.gt(0.0)?.to_dtype(DType::F32)?;
+        let filled = batch.depth_in.narrow(1, 0, 1)?;
+        let gt = ((&batch.depth_gt * &valid)? + (filled * (1.0 - &valid)?)?)?;
+        let images = Tensor::cat(
+            &[
+                &batch.rgb,
+                &batch.depth_in,
+                &gt.repeat((1, 3, 1, 1))?,
+                &batch.semantic_gt,
+            ],
+            0,
+        )?;
+        let (images, _) = self.model.pad_frames(&images)?;
+        let latents = self.model.encode(&images)?.detach();
+        let part = |i: usize| latents.narrow(0, i * n, n);
+        let x0 = self.model.denoise(&part(0)?, &part(1)?)?;
+        // Each latent cell stands for a factor x factor block of the padded frame.
+        let factor = self.model.vae.config.downsampling_factor();
+        let (weights, _) = self.model.pad_frames(&Tensor::cat(
+            &[&batch.depth_valid, &batch.semantic_valid],
+            0,
+        )?)?;
+        let weights = weights.avg_pool2d(factor)?;
+        let total = masked_l1(&x0.narrow(0, 0, n)?, &part(2)?, &weights.narrow(0, 0, n)?)?;
+        let depth = total.to_scalar::<f32>()?;
+        let mut total = total;
+        let mut semantic = 0.0;
+        if self.model.tasks() >= 2 {
+            let term = masked_l1(&x0.narrow(0, n, n)?, &part(3)?, &weights.narrow(0, n, n)?)?;
+            semantic = term.to_scalar::<f32>()?;
+            total = (total + (term * self.semantic_weight)?)?;
+        }
+        Ok(StepLosses {
+            total,
+            depth,
+            semantic,
+            object_rmse: 0.0,
         })
     }
 
@@ -368,6 +446,59 @@ mod tests {
             .err()
             .unwrap();
         assert!(e.to_string().contains("1000"), "{e}");
+    }
+
+    #[test]
+    fn latent_losses_reach_every_parameter_and_overfit() {
+        let dev = Device::Cpu;
+        let mut t = UNetTrainer::load(ModelSource::Dir(&tiny()), &dev).unwrap();
+        t.loss_space = LossSpace::Latent;
+        t.semantic_weight = 1.0;
+        let vars = named_vars(&t.varmap).unwrap();
+        let b = batch(&dev);
+        let first = t.losses(&b).unwrap();
+        assert_eq!(first.object_rmse, 0.0);
+        let grads = first.total.backward().unwrap();
+        let without: Vec<&String> = vars
+            .iter()
+            .filter(|(_, v)| {
+                grads.get(v.as_tensor()).is_none_or(|g| {
+                    let s: f32 = g.abs().unwrap().sum_all().unwrap().to_scalar().unwrap();
+                    s == 0.0 || !s.is_finite()
+                })
+            })
+            .map(|(n, _)| n)
+            .collect();
+        assert!(without.is_empty(), "without gradient: {without:?}");
+        let cfg = AdamWConfig {
+            lr: 2e-3,
+            ..Default::default()
+        };
+        let mut opt = AdamW::new(vars, cfg).unwrap();
+        opt.update(&grads).unwrap();
+        let mut last = (first.depth, first.semantic);
+        for _ in 0..30 {
+            let l = t.losses(&b).unwrap();
+            last = (l.depth, l.semantic);
+            opt.update(&l.total.backward().unwrap()).unwrap();
+        }
+        assert!(
+            last.0 < 0.5 * first.depth,
+            "depth {} -> {}",
+            first.depth,
+            last.0
+        );
+        assert!(
+            last.1 < 0.5 * first.semantic,
+            "semantic {} -> {}",
+            first.semantic,
+            last.1
+        );
+
+        // A zero weight everywhere leaves nothing to learn from.
+        let mut empty = b.clone();
+        empty.semantic_valid = b.semantic_valid.zeros_like().unwrap();
+        assert_eq!(t.losses(&empty).unwrap().semantic, 0.0);
     }
 
     #[test]

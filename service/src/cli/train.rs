@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use didsee_lab::train::unet::{train_unet, Objective, UNetConfig};
+use didsee_lab::train::unet::{train_unet, LossSpace, Objective, UNetConfig};
 use didsee_lab::train::vae::{train_vae as train_vae_loop, VaeConfig};
 use didsee_lab::train::LoopConfig;
 
@@ -108,6 +108,11 @@ pub struct TrainArgs {
     /// space; serve or evaluate it with --steps N). diffusion needs --no-semantic.
     #[arg(long, default_value = "single-step", value_parser = ["single-step", "diffusion"])]
     objective: String,
+    /// Where the single-step losses are measured: pixel (the paper's: decoded through the
+    /// frozen VAE) or latent (against the encoder's latents of the ground truth: no decoder
+    /// in the graph, several times faster per step; --object-rmse-weight needs pixel).
+    #[arg(long, default_value = "pixel", value_parser = ["pixel", "latent"])]
+    loss_space: String,
     /// Train without the semantic enhancer: no task switcher (the start folder's class
     /// embedding is left out), no cross-task attention, the depth task only. The
     /// checkpoints' configs say so.
@@ -255,6 +260,13 @@ pub fn train(a: TrainArgs) -> Result<()> {
                 "--objective {}: allowed {}",
                 a.objective,
                 Objective::ALLOWED
+            )
+        })?,
+        loss_space: LossSpace::parse(&a.loss_space).ok_or_else(|| {
+            anyhow::anyhow!(
+                "--loss-space {}: allowed {}",
+                a.loss_space,
+                LossSpace::ALLOWED
             )
         })?,
         depth_only: a.no_semantic,
