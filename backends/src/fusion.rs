@@ -1,6 +1,8 @@
 //! Sensor-trusting fusion: the sensor's depth wherever it is valid on a surface it measures
 //! well, the network's depth (aligned to the sensor) only where the sensor has no depth or the
-//! class map says the surface is transparent or specular.
+//! class map says the surface is transparent or specular and the sensor reads deeper than the
+//! network there: such surfaces make an active sensor read too deep (through the glass to what
+//! lies behind, or along a mirror's reflected path), not too near.
 //!
 //! Alignment: each connected region of inserted pixels gets one offset, the median of
 //! `sensor - network` over the kept sensor pixels within `ring_px` of the region, so the
@@ -38,6 +40,10 @@ pub struct FusionSettings {
     /// there is replaced. 0 follows the class map; more keeps the sensor where the class
     /// map is unsure; less replaces it where the class map is unsure.
     pub class_margin: f32,
+    /// On a transparent or specular pixel where the sensor has depth, the network's aligned
+    /// depth is taken only where it is nearer than the sensor's by more than this (metres);
+    /// elsewhere the sensor's reading stays. `None`: the class map alone decides.
+    pub see_through_m: Option<f32>,
 }
 
 impl Default for FusionSettings {
@@ -46,6 +52,7 @@ impl Default for FusionSettings {
             ring_px: 4,
             min_ring_pixels: 8,
             class_margin: 0.0,
+            see_through_m: Some(0.01),
         }
     }
 }
@@ -198,9 +205,13 @@ pub fn fuse(
     source.clear();
     let mut taken = 0;
     for i in 0..n {
-        if inserted[i] {
+        let aligned = model_m[i] + offsets.get(region[i] as usize).copied().unwrap_or(0.0);
+        let sensor_behind = |margin: f32| sensor_m[i] - aligned > margin;
+        let replace = inserted[i]
+            && (!sensor_m[i].is_finite() || settings.see_through_m.is_none_or(sensor_behind));
+        if replace {
             taken += 1;
-            out_m.push(model_m[i] + offsets[region[i] as usize]);
+            out_m.push(aligned);
             source.push(DepthSource::Model as u8);
         } else {
             out_m.push(sensor_m[i]);
@@ -281,6 +292,43 @@ mod tests {
         // No sensor pixel at all: the network's depth as it is.
         fuse(&[nan; 4], &[0.7; 4], &[], 2, &settings, &mut out, &mut src);
         assert_eq!(out, vec![0.7; 4]);
+    }
+
+    #[test]
+    fn a_sensor_reading_nearer_than_the_network_stays_on_glass() {
+        // A row on a transparent object: the sensor reads the table behind it (1.2 m) at
+        // pixels 1 and 2, and the object itself (1.0 m) at pixel 3; the network says 1.0 m.
+        let sensor = [1.0, 1.2, 1.2, 1.0, 1.0];
+        let model = [1.0; 5];
+        let glass = [false, true, true, true, false];
+        let (mut out, mut src) = (Vec::new(), Vec::new());
+        let settings = FusionSettings {
+            min_ring_pixels: 1,
+            ..FusionSettings::default()
+        };
+        assert_eq!(
+            fuse(&sensor, &model, &glass, 5, &settings, &mut out, &mut src),
+            2
+        );
+        assert_eq!(out, [1.0, 1.0, 1.0, 1.0, 1.0]);
+        assert_eq!(src, [0, 1, 1, 0, 0]);
+        // A network nearer by no more than the margin leaves the sensor's depth (no offset:
+        // too few ring pixels).
+        let near = [1.0, 1.195, 1.198, 1.0, 1.0];
+        let settings = FusionSettings {
+            see_through_m: Some(0.01),
+            min_ring_pixels: 100,
+            ..FusionSettings::default()
+        };
+        fuse(&near, &[1.19; 5], &glass, 5, &settings, &mut out, &mut src);
+        assert_eq!(src, [0, 0, 0, 0, 0]);
+        // Off: the class map alone decides.
+        let settings = FusionSettings {
+            see_through_m: None,
+            ..settings
+        };
+        fuse(&sensor, &model, &glass, 5, &settings, &mut out, &mut src);
+        assert_eq!(src, [0, 1, 1, 1, 0]);
     }
 
     #[test]

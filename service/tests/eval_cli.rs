@@ -136,6 +136,20 @@ fn eval_errors_name_the_problem() {
         e.contains("not a synthetic root") && e.contains("dataset.json"),
         "{e}"
     );
+    let e = run(&["--dataset", "clearpose", "--fusion-see-through-m", "-0.1"]);
+    assert!(
+        e.contains("--fusion-see-through-m") && e.contains("or off"),
+        "{e}"
+    );
+    let e = run(&[
+        "--dataset",
+        "clearpose",
+        "--service",
+        "nobody/here",
+        "--fusion-see-through-m",
+        "off",
+    ]);
+    assert!(e.contains("didsee serve"), "{e}");
 }
 
 #[test]

@@ -9,6 +9,7 @@ use didsee_proto::{ColorEncoding, DepthRange};
 
 use crate::data::Sample;
 use crate::LabError;
+use didsee_backends::fusion::FusionSettings;
 use didsee_backends::{build, Backend, BackendInput, BackendOutput, BackendSpec};
 
 /// Something that completes a sample's depth.
@@ -118,13 +119,15 @@ impl Predictor for Daemon {
 }
 
 /// Builds the in-process backend `name` (`NAME:model` for its unfused output); `model` is the
-/// model backend's folder, `device` where it runs and `steps` its inference steps. Every
+/// model backend's folder, `device` where it runs, `steps` its inference steps and `fusion`
+/// how its fused output is made. Every
 /// in-process method of `didsee eval` is built here.
 pub fn in_process(
     name: &str,
     model: Option<&Path>,
     device: Option<&str>,
     steps: Option<usize>,
+    fusion: FusionSettings,
 ) -> Result<Box<dyn Predictor>, LabError> {
     let (base, model_only) = match name.strip_suffix(":model") {
         Some(base) => (base, true),
@@ -135,6 +138,7 @@ pub fn in_process(
         model: model.map(Path::to_path_buf),
         device: device.map(str::to_string),
         steps,
+        fusion,
         ..Default::default()
     };
     let backend = build(&spec).map_err(|e| {
@@ -193,7 +197,7 @@ mod tests {
 
     #[test]
     fn an_unknown_backend_is_named_once() {
-        let e = in_process("magic", None, None, None)
+        let e = in_process("magic", None, None, None, FusionSettings::default())
             .err()
             .expect("refused")
             .to_string();

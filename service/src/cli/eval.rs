@@ -50,6 +50,8 @@ pub struct EvalArgs {
     /// step). A model trained with `didsee train --objective diffusion` takes more.
     #[arg(long)]
     steps: Option<usize>,
+    #[command(flatten)]
+    fusion: super::fusion::FusionArgs,
     /// Evaluate through the daemon serving this iceoryx2 service instead of in-process
     /// (--backend, if given, must be the one it runs).
     #[arg(long)]
@@ -122,6 +124,9 @@ fn methods(a: &EvalArgs) -> Result<Vec<Box<dyn Predictor>>> {
                 a.backends.join(",")
             );
         }
+        if a.fusion.settings() != didsee_backends::fusion::FusionSettings::default() {
+            bail!("--service: the daemon fuses with its own settings; give --fusion-* to `didsee serve`");
+        }
         if !(a.timeout.is_finite() && a.timeout > 0.0) {
             bail!(
                 "--timeout {}: must be a positive number of seconds",
@@ -160,6 +165,7 @@ fn methods(a: &EvalArgs) -> Result<Vec<Box<dyn Predictor>>> {
             model,
             a.device.as_deref(),
             steps,
+            a.fusion.settings(),
         )?);
     }
     Ok(out)

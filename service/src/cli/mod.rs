@@ -6,6 +6,7 @@ mod complete;
 mod daemon_child;
 mod demo;
 mod eval;
+mod fusion;
 mod init;
 mod serve;
 mod status;

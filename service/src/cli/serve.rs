@@ -1,9 +1,9 @@
 use std::path::PathBuf;
 
+use super::fusion::FusionArgs;
 use crate::daemon::{serve, DaemonConfig};
 use anyhow::{anyhow, Result};
 use clap::Args;
-use didsee_backends::fusion::FusionSettings;
 use didsee_backends::{build, BackendSpec};
 use didsee_proto::DEFAULT_SERVICE;
 
@@ -28,24 +28,8 @@ pub struct BackendArgs {
     /// cpu, or cuda (needs a binary built with --features cuda).
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Fusion: how far around a region of model depth (pixels) the sensor depth its offset is
-    /// fitted on lies.
-    #[arg(long, default_value_t = FusionSettings::default().ring_px)]
-    pub fusion_ring_px: usize,
-    /// Fusion: how much nearer a transparent or specular colour than a background or diffuse
-    /// one a pixel of the decoded class image must be before the sensor's depth there is
-    /// replaced (0: the class map as it is; more trusts the sensor where the class map is
-    /// unsure). Palette colours span [-1, 1] per channel; black to green is 2.
-    #[arg(long, default_value_t = FusionSettings::default().class_margin, allow_negative_numbers = true, value_parser = class_margin)]
-    pub fusion_class_margin: f32,
-}
-
-/// A class margin on the command line: a finite distance within [-2, 2].
-fn class_margin(s: &str) -> Result<f32, String> {
-    match s.parse::<f32>() {
-        Ok(m) if (-2.0..=2.0).contains(&m) => Ok(m),
-        _ => Err(format!("{s:?}: must be a number from -2 to 2")),
-    }
+    #[command(flatten)]
+    pub fusion: FusionArgs,
 }
 
 impl BackendArgs {
@@ -56,11 +40,7 @@ impl BackendArgs {
             steps: self.steps,
             schedule: self.schedule.clone(),
             device: Some(self.device.clone()),
-            fusion: FusionSettings {
-                ring_px: self.fusion_ring_px,
-                class_margin: self.fusion_class_margin,
-                ..FusionSettings::default()
-            },
+            fusion: self.fusion.settings(),
         }
     }
 }

@@ -1,0 +1,67 @@
+//! The fusion rule's settings on the command line (`serve`, `bench model`, `eval`).
+
+use clap::Args;
+use didsee_backends::fusion::FusionSettings;
+
+/// How the model backend fuses its depth with the sensor's (docs/protocol.md, "Fusion").
+#[derive(Args, Debug, Clone)]
+pub struct FusionArgs {
+    /// Fusion: how far around a region of model depth (pixels) the sensor depth its offset is
+    /// fitted on lies.
+    #[arg(long, default_value_t = FusionSettings::default().ring_px)]
+    pub fusion_ring_px: usize,
+    /// Fusion: how much nearer a transparent or specular colour than a background or diffuse
+    /// one a pixel of the decoded class image must be before the sensor's depth there is
+    /// replaced (0: the class map as it is; more trusts the sensor where the class map is
+    /// unsure). Palette colours span [-1, 1] per channel; black to green is 2.
+    #[arg(long, default_value_t = FusionSettings::default().class_margin, allow_negative_numbers = true, value_parser = class_margin)]
+    pub fusion_class_margin: f32,
+    /// Fusion: on a transparent or specular pixel the sensor measured, the network's depth
+    /// replaces the sensor's only where it is nearer by more than this many metres (such
+    /// surfaces make a sensor read too deep, never too near); `off`: the class map alone
+    /// decides.
+    #[arg(long, default_value_t = SeeThrough(FusionSettings::default().see_through_m), allow_negative_numbers = true, value_parser = see_through_m)]
+    pub fusion_see_through_m: SeeThrough,
+}
+
+impl FusionArgs {
+    pub fn settings(&self) -> FusionSettings {
+        FusionSettings {
+            ring_px: self.fusion_ring_px,
+            class_margin: self.fusion_class_margin,
+            see_through_m: self.fusion_see_through_m.0,
+            ..FusionSettings::default()
+        }
+    }
+}
+
+/// `--fusion-see-through-m`: metres, or off.
+#[derive(Debug, Clone, Copy)]
+pub struct SeeThrough(Option<f32>);
+
+impl std::fmt::Display for SeeThrough {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.0 {
+            Some(m) => write!(f, "{m}"),
+            None => f.write_str("off"),
+        }
+    }
+}
+
+fn see_through_m(s: &str) -> Result<SeeThrough, String> {
+    if s == "off" {
+        return Ok(SeeThrough(None));
+    }
+    match s.parse::<f32>() {
+        Ok(m) if (0.0..=10.0).contains(&m) => Ok(SeeThrough(Some(m))),
+        _ => Err(format!("{s:?}: must be metres from 0 to 10, or off")),
+    }
+}
+
+/// A class margin on the command line: a finite distance within [-2, 2].
+fn class_margin(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(m) if (-2.0..=2.0).contains(&m) => Ok(m),
+        _ => Err(format!("{s:?}: must be a number from -2 to 2")),
+    }
+}
