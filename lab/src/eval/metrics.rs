@@ -90,6 +90,34 @@ pub fn masks(
     (all, object)
 }
 
+/// Width of the band along the image's edges that [`border_masks`] sets apart, pixels.
+pub const BORDER_BAND_PX: usize = 8;
+
+/// `all` split into the pixels within `band` pixels of the image's edges and the rest: a
+/// model whose convolutions see the frame's edge as a cliff errs in the band.
+pub fn border_masks(
+    all: &[bool],
+    width: usize,
+    height: usize,
+    band: usize,
+) -> (Vec<bool>, Vec<bool>) {
+    let near_edge = |i: usize| {
+        let (x, y) = (i % width, i / width);
+        x < band || y < band || x + band >= width || y + band >= height
+    };
+    let border = all
+        .iter()
+        .enumerate()
+        .map(|(i, &a)| a && near_edge(i))
+        .collect();
+    let interior = all
+        .iter()
+        .enumerate()
+        .map(|(i, &a)| a && !near_edge(i))
+        .collect();
+    (border, interior)
+}
+
 /// What an image with an empty mask contributes to the mean.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use serde_json::{json, Value};
 
-use super::metrics::{DepthMetrics, EmptyMask, MeanMetrics};
+use super::metrics::{DepthMetrics, EmptyMask, MeanMetrics, BORDER_BAND_PX};
 use super::run::{EvalResult, MethodResult};
 use super::visual::ERROR_BAR_MAX_M;
 use crate::LabError;
@@ -88,6 +88,28 @@ pub fn markdown(r: &EvalResult) -> String {
     table(&mut s, &r.methods, |m| &m.all);
     s.push_str("\n## Object (transparent / specular) pixels\n\n");
     table(&mut s, &r.methods, |m| &m.object);
+    let _ = writeln!(
+        s,
+        "\n## Image borders\n\nMean absolute error of the valid-GT pixels within {BORDER_BAND_PX} px of the \
+         image's edges against the others.\n\n| method | MAE border (m) | MAE interior (m) | \
+         border / interior |\n|---|---|---|---|"
+    );
+    for m in &r.methods {
+        let (Some(b), Some(i)) = (m.border.mean(), m.interior.mean()) else {
+            let _ = writeln!(s, "| {} | - | - | - |", m.name);
+            continue;
+        };
+        let ratio = if i.mae_m > 0.0 {
+            format!("{:.2}", b.mae_m / i.mae_m)
+        } else {
+            "-".into()
+        };
+        let _ = writeln!(
+            s,
+            "| {} | {:.4} | {:.4} | {ratio} |",
+            m.name, b.mae_m, i.mae_m
+        );
+    }
     if let Some(names) = &r.class_names {
         let with: Vec<&MethodResult> = r.methods.iter().filter(|m| m.classes.is_some()).collect();
         s.push_str("\n## Class maps\n\n");
@@ -149,6 +171,8 @@ fn to_json(r: &EvalResult) -> Value {
                 "name": m.name,
                 "all": mean_json(&m.all),
                 "object": mean_json(&m.object),
+                "border": mean_json(&m.border),
+                "interior": mean_json(&m.interior),
                 "classes": m.classes.as_ref().map(|c| json!({
                     "pixel_accuracy_pct": c.pixel_accuracy_pct(),
                     "iou": c.iou(),

@@ -5,7 +5,10 @@ use std::time::Instant;
 
 use didsee_proto::DepthRange;
 
-use super::metrics::{image_metrics, masks, ClassMetrics, DepthMetrics, EmptyMask, MeanMetrics};
+use super::metrics::{
+    border_masks, image_metrics, masks, ClassMetrics, DepthMetrics, EmptyMask, MeanMetrics,
+    BORDER_BAND_PX,
+};
 use super::predict::{Predictor, RAW_INPUT};
 use super::visual;
 use crate::data::{Dataset, CLASS_NAMES};
@@ -40,6 +43,10 @@ pub struct MethodResult {
     pub all: MeanMetrics,
     /// Valid-GT pixels inside the dataset's object mask.
     pub object: MeanMetrics,
+    /// Valid-GT pixels within [`BORDER_BAND_PX`] of the image's edges, and the others (not
+    /// in per_image.csv).
+    pub border: MeanMetrics,
+    pub interior: MeanMetrics,
     pub classes: Option<ClassMetrics>,
     /// Mean wall time per frame in this process (for a daemon: the round trip).
     pub mean_ms: f64,
@@ -52,6 +59,8 @@ impl MethodResult {
             name: name.to_string(),
             all: MeanMetrics::default(),
             object: MeanMetrics::default(),
+            border: MeanMetrics::default(),
+            interior: MeanMetrics::default(),
             classes: None,
             mean_ms: 0.0,
             total_ms: 0.0,
@@ -98,6 +107,8 @@ struct Scored<'a> {
     gt_m: &'a [f32],
     all: &'a [bool],
     object: &'a [bool],
+    border: &'a [bool],
+    interior: &'a [bool],
 }
 
 fn record(
@@ -123,6 +134,12 @@ fn record(
             metrics: m,
             ms,
         });
+    }
+    for (mask, mean) in [
+        (s.border, &mut result.border),
+        (s.interior, &mut result.interior),
+    ] {
+        mean.add(image_metrics(pred_m, s.gt_m, mask), policy);
     }
     result.total_ms += ms;
 }
@@ -163,12 +180,15 @@ pub fn evaluate(
             &sample.object_mask,
             opts.protocol.gt_range,
         );
+        let (border, interior) = border_masks(&all, sample.width, sample.height, BORDER_BAND_PX);
         let scored = Scored {
             index,
             id: &sample.id,
             gt_m: &sample.gt_depth_m,
             all: &all,
             object: &object,
+            border: &border,
+            interior: &interior,
         };
         record(&mut results[0], &mut rows, policy, &scored, &input_m, 0.0);
         for (mi, method) in methods.iter_mut().enumerate() {

@@ -257,6 +257,11 @@ fn evaluate_counts_empty_masks_and_fill_beats_raw() {
         md.contains("| raw input depth |") && md.contains("| fill |"),
         "{md}"
     );
+    assert!(md.contains("## Image borders"), "{md}");
+    assert_eq!(
+        fill.border.images + fill.interior.images,
+        2 * fill.all.images
+    );
     let csv = std::fs::read_to_string(out.path().join("per_image.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 12);
     // The empty-mask image has empty metric fields.
@@ -328,4 +333,19 @@ fn a_perfect_method_scores_perfectly_with_class_maps() {
         md.contains("IoU transparent") && md.contains("| oracle | 100.00 |"),
         "{md}"
     );
+}
+
+#[test]
+fn border_masks_split_the_valid_pixels_at_the_band() {
+    use super::metrics::border_masks;
+    let (w, h) = (20, 12);
+    let mut all = vec![true; w * h];
+    all[0] = false; // a corner without GT is in neither
+    all[6 * w + 10] = false; // nor is an interior one
+    let (border, interior) = border_masks(&all, w, h, 4);
+    let count = |m: &[bool]| m.iter().filter(|&&b| b).count();
+    assert_eq!(count(&interior), (w - 8) * (h - 8) - 1);
+    assert_eq!(count(&border), w * h - (w - 8) * (h - 8) - 1);
+    assert!(border[3 * w + 10] && !border[4 * w + 10] && interior[4 * w + 4]);
+    assert!(border[5 * w + 16] && !interior[5 * w + 16]);
 }
