@@ -5,8 +5,9 @@
 //! lies behind, or along a mirror's reflected path), not too near.
 //!
 //! Alignment: each connected region of inserted pixels gets one offset, the median of
-//! `sensor - network` over the kept sensor pixels within `ring_px` of the region, so the
-//! inserted depth meets the sensor's at the seam instead of stepping to the network's scale.
+//! `sensor - network` over the kept sensor pixels within `ring_px` of the region, applied in
+//! full at the seam and fading out over `fade_px` pixels into the region, so the inserted
+//! depth meets the sensor's at the seam without carrying the ring's error inside.
 
 use std::collections::VecDeque;
 
@@ -32,6 +33,11 @@ pub struct FusionSettings {
     /// How far around an inserted region (pixels, Chebyshev distance) the kept sensor pixels
     /// that fit its offset lie.
     pub ring_px: usize,
+    /// Over how many pixels into a region its offset fades out (0: the whole region is
+    /// shifted). The offset closes the step at the seam; further in, the network's own depth
+    /// is better than one carried over from around the region, whose ring often spans two
+    /// surfaces (holes lie along depth edges) or the network's blur across an outline.
+    pub fade_px: usize,
     /// Regions whose ring has fewer kept pixels than this are inserted without an offset.
     pub min_ring_pixels: usize,
     /// How much closer (distance in the decoded class image, whose palette colours span
@@ -50,6 +56,7 @@ impl Default for FusionSettings {
     fn default() -> Self {
         Self {
             ring_px: 4,
+            fade_px: 2,
             min_ring_pixels: 8,
             class_margin: 0.0,
             see_through_m: Some(0.01),
@@ -201,11 +208,23 @@ pub fn fuse(
         })
         .collect();
 
+    let depth_in = if settings.fade_px > 0 {
+        depth_into_regions(&inserted, width, height, settings.fade_px)
+    } else {
+        Vec::new()
+    };
+    let fade = |i: usize| match depth_in.get(i) {
+        // 1 at the seam, falling to 0 at fade_px + 1 pixels in.
+        Some(&d) => (1.0 - (d.saturating_sub(1)) as f32 / settings.fade_px as f32).max(0.0),
+        None => 1.0,
+    };
+
     out_m.clear();
     source.clear();
     let mut taken = 0;
     for i in 0..n {
-        let aligned = model_m[i] + offsets.get(region[i] as usize).copied().unwrap_or(0.0);
+        let offset = offsets.get(region[i] as usize).copied().unwrap_or(0.0);
+        let aligned = model_m[i] + if offset != 0.0 { offset * fade(i) } else { 0.0 };
         let sensor_behind = |margin: f32| sensor_m[i] - aligned > margin;
         let replace = inserted[i]
             && (!sensor_m[i].is_finite() || settings.see_through_m.is_none_or(sensor_behind));
@@ -219,6 +238,38 @@ pub fn fuse(
         }
     }
     taken
+}
+
+/// For each inserted pixel, its Chebyshev distance to the nearest kept pixel (1 next to the
+/// seam), up to `limit + 1`; `u32::MAX` deeper (or when nothing is kept). 0 for kept pixels.
+fn depth_into_regions(inserted: &[bool], width: usize, height: usize, limit: usize) -> Vec<u32> {
+    let n = inserted.len();
+    let mut dist = vec![u32::MAX; n];
+    let mut queue: VecDeque<usize> = (0..n).filter(|&i| !inserted[i]).collect();
+    for &i in &queue {
+        dist[i] = 0;
+    }
+    while let Some(i) = queue.pop_front() {
+        let d = dist[i];
+        if d as usize > limit {
+            continue;
+        }
+        let (x, y) = ((i % width) as isize, (i / width) as isize);
+        for dy in -1..=1 {
+            for dx in -1..=1 {
+                let (nx, ny) = (x + dx, y + dy);
+                if nx < 0 || ny < 0 || nx >= width as isize || ny >= height as isize {
+                    continue;
+                }
+                let j = ny as usize * width + nx as usize;
+                if dist[j] == u32::MAX {
+                    dist[j] = d + 1;
+                    queue.push_back(j);
+                }
+            }
+        }
+    }
+    dist
 }
 
 #[cfg(test)]
@@ -258,17 +309,29 @@ mod tests {
         }
         let model = vec![1.5f32; w * w];
         let (mut out, mut src) = (Vec::new(), Vec::new());
-        fuse(
-            &sensor,
-            &model,
-            &[],
-            w,
-            &FusionSettings::default(),
-            &mut out,
-            &mut src,
-        );
+        let whole_region = FusionSettings {
+            fade_px: 0,
+            ..FusionSettings::default()
+        };
+        fuse(&sensor, &model, &[], w, &whole_region, &mut out, &mut src);
         assert!(out.iter().all(|&d| (d - 2.0).abs() < 1e-6), "{out:?}");
         assert_eq!(src.iter().filter(|&&s| s == 1).count(), 9);
+    }
+
+    #[test]
+    fn the_offset_is_whole_at_the_seam_and_fades_into_the_region() {
+        // A row at 2 m with a 5-pixel hole; the network says 1.5 m (offset 0.5).
+        let nan = f32::NAN;
+        let sensor = [2.0, 2.0, nan, nan, nan, nan, nan, 2.0, 2.0];
+        let settings = FusionSettings {
+            ring_px: 2,
+            min_ring_pixels: 2,
+            fade_px: 2,
+            ..FusionSettings::default()
+        };
+        let (mut out, mut src) = (Vec::new(), Vec::new());
+        fuse(&sensor, &[1.5; 9], &[], 9, &settings, &mut out, &mut src);
+        assert_eq!(out, [2.0, 2.0, 2.0, 1.75, 1.5, 1.75, 2.0, 2.0, 2.0]);
     }
 
     #[test]

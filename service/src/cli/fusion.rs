@@ -10,6 +10,10 @@ pub struct FusionArgs {
     /// fitted on lies.
     #[arg(long, default_value_t = FusionSettings::default().ring_px)]
     pub fusion_ring_px: usize,
+    /// Fusion: over how many pixels into a region of model depth its offset fades out (0:
+    /// the whole region is shifted).
+    #[arg(long, default_value_t = FusionSettings::default().fade_px)]
+    pub fusion_fade_px: usize,
     /// Fusion: how much nearer a transparent or specular colour than a background or diffuse
     /// one a pixel of the decoded class image must be before the sensor's depth there is
     /// replaced (0: the class map as it is; more trusts the sensor where the class map is
@@ -28,6 +32,7 @@ impl FusionArgs {
     pub fn settings(&self) -> FusionSettings {
         FusionSettings {
             ring_px: self.fusion_ring_px,
+            fade_px: self.fusion_fade_px,
             class_margin: self.fusion_class_margin,
             see_through_m: self.fusion_see_through_m.0,
             ..FusionSettings::default()
