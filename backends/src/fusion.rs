@@ -44,11 +44,14 @@ pub struct FusionSettings {
     /// [-1, 1] per channel: black to green is 2) a pixel's colour must be to a transparent
     /// or specular colour than to a background or diffuse one before the sensor's depth
     /// there is replaced. 0 follows the class map; more keeps the sensor where the class
-    /// map is unsure; less replaces it where the class map is unsure.
+    /// map is unsure; less replaces it where the class map is unsure. The default, 1, asks
+    /// for a colour well inside its class: the grey levels of the embedded model's palette
+    /// lie 1.15 apart.
     pub class_margin: f32,
-    /// On a transparent or specular pixel where the sensor has depth, the network's aligned
-    /// depth is taken only where it is nearer than the sensor's by more than this (metres);
-    /// elsewhere the sensor's reading stays. `None`: the class map alone decides.
+    /// On a transparent or specular pixel where the sensor has depth z, the network's aligned
+    /// depth is taken only where it is nearer than the sensor's by more than this many metres
+    /// times (z / 1 m)^2, the way a depth camera's noise grows; elsewhere the sensor's
+    /// reading stays. `None`: the class map alone decides.
     pub see_through_m: Option<f32>,
 }
 
@@ -58,8 +61,8 @@ impl Default for FusionSettings {
             ring_px: 4,
             fade_px: 2,
             min_ring_pixels: 8,
-            class_margin: 0.0,
-            see_through_m: Some(0.01),
+            class_margin: 1.0,
+            see_through_m: Some(0.02),
         }
     }
 }
@@ -225,7 +228,7 @@ pub fn fuse(
     for i in 0..n {
         let offset = offsets.get(region[i] as usize).copied().unwrap_or(0.0);
         let aligned = model_m[i] + if offset != 0.0 { offset * fade(i) } else { 0.0 };
-        let sensor_behind = |margin: f32| sensor_m[i] - aligned > margin;
+        let sensor_behind = |margin: f32| sensor_m[i] - aligned > margin * sensor_m[i].powi(2);
         let replace = inserted[i]
             && (!sensor_m[i].is_finite() || settings.see_through_m.is_none_or(sensor_behind));
         if replace {
@@ -385,6 +388,23 @@ mod tests {
         };
         fuse(&near, &[1.19; 5], &glass, 5, &settings, &mut out, &mut src);
         assert_eq!(src, [0, 0, 0, 0, 0]);
+        // The margin grows with the square of the depth: 5 cm in front of a reading at 1 m
+        // (pixels 1 and 3) is replaced, in front of one at 2 m (margin 8 cm) it is not.
+        let scaled = FusionSettings {
+            see_through_m: Some(0.02),
+            ..settings
+        };
+        let far = [1.0, 1.0, 2.0, 1.0, 1.0];
+        fuse(
+            &far,
+            &[0.95, 0.95, 1.95, 0.95, 0.95],
+            &glass,
+            5,
+            &scaled,
+            &mut out,
+            &mut src,
+        );
+        assert_eq!(src, [0, 1, 0, 1, 0]);
         // Off: the class map alone decides.
         let settings = FusionSettings {
             see_through_m: None,

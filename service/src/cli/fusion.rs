@@ -21,9 +21,9 @@ pub struct FusionArgs {
     #[arg(long, default_value_t = FusionSettings::default().class_margin, allow_negative_numbers = true, value_parser = class_margin)]
     pub fusion_class_margin: f32,
     /// Fusion: on a transparent or specular pixel the sensor measured, the network's depth
-    /// replaces the sensor's only where it is nearer by more than this many metres (such
-    /// surfaces make a sensor read too deep, never too near); `off`: the class map alone
-    /// decides.
+    /// replaces the sensor's only where it is nearer by more than this many metres at 1 m,
+    /// scaled by the square of the sensor's depth like its noise (4x at 2 m). Such surfaces
+    /// make a sensor read too deep, never too near. `off`: the class map alone decides.
     #[arg(long, default_value_t = SeeThrough(FusionSettings::default().see_through_m), allow_negative_numbers = true, value_parser = see_through_m)]
     pub fusion_see_through_m: SeeThrough,
 }
