@@ -2,7 +2,8 @@
 
 Loads the embedded model folder exactly as a diffusers user would (UNet2DConditionModel,
 AutoencoderKL and DDIMScheduler via from_pretrained, nothing forced), runs one DidSee
-request on a fixed 96x64 frame (one DDIM step at the scheduler's own first timestep, x0 from
+request on a fixed 96x64 frame, with the folder's context border (one DDIM step at the
+scheduler's own first timestep, x0 from
 `scheduler.step(...).pred_original_sample`) and writes
 tests/fixtures/reference/embedded_pipeline.safetensors (the frame and the predicted depth).
 If the folder's scheduler_config.json left a key to diffusers' default that changes the
@@ -32,7 +33,7 @@ from make_reference_fixtures import (  # noqa: E402
 
 MODEL = os.path.join(REPO, "models", "embedded")
 OUT = os.path.join(REPO, "tests", "fixtures", "reference", "embedded_pipeline.safetensors")
-W, H = 96, 64  # a multiple of the folder's pad_multiple_px (32): no padding involved
+W, H = 96, 64  # a multiple of the folder's pad_multiple_px (32)
 
 
 def frame():
@@ -55,7 +56,12 @@ def main():
     torch.set_num_threads(1)
     cfg = json.load(open(os.path.join(MODEL, "didsee.json")))
     assert cfg["target_input"] == "zeros"
-    assert cfg.get("context_pad_px", 0) == 0, "the script does not add a context border"
+    # The context border of didsee.json, edge pixels replicated, then up to the size multiple:
+    # what the Rust pipeline's pad_frames does.
+    c = cfg.get("context_pad_px") or 0
+    m = cfg.get("pad_multiple_px") or 8
+    ph, pw = -(-(H + 2 * c) // m) * m, -(-(W + 2 * c) // m) * m
+    pad = (c, pw - W - c, c, ph - H - c)
     unet = UNet2DConditionModel.from_pretrained(os.path.join(MODEL, "unet")).eval()
     vae = AutoencoderKL.from_pretrained(os.path.join(MODEL, "vae")).eval()
     sched = DDIMScheduler.from_pretrained(os.path.join(MODEL, "scheduler"))
@@ -71,15 +77,17 @@ def main():
     sched.set_timesteps(1)
     t = sched.timesteps[0]
     with torch.no_grad():
-        z_rgb = vae.encode(x).latent_dist.mean * sf
-        z_d = vae.encode(dn).latent_dist.mean * sf
+        xp = torch.nn.functional.pad(x, pad, mode="replicate")
+        dp = torch.nn.functional.pad(dn, pad, mode="replicate")
+        z_rgb = vae.encode(xp).latent_dist.mean * sf
+        z_d = vae.encode(dp).latent_dist.mean * sf
         z_t = torch.zeros_like(z_rgb)
         inp = torch.cat([torch.cat([z_rgb, z_d, z_t], dim=1)] * 2, dim=0)
         cls = torch.tensor([DEPTH_TASK, SEM_TASK], dtype=torch.float32)
         v = unet(inp, torch.stack([t, t]), encoder_hidden_states=emb.repeat(2, 1, 1),
                  class_labels=cls).sample
         x0 = sched.step(v, t, torch.cat([z_t, z_t])).pred_original_sample
-        dec = vae.decode(x0 / sf).sample
+        dec = vae.decode(x0 / sf).sample[:, :, c:c + H, c:c + W]
     pred = (dec[0].mean(dim=0).clamp(-1.0, 1.0) + 1.0) / 2.0 * (dmax - dmin) + dmin
     print(f"timestep {int(t)}, x0 = -v: {torch.allclose(x0, -v, atol=1e-6)}, "
           f"pred depth {pred.min():.4f}..{pred.max():.4f} m")
