@@ -86,7 +86,7 @@ fn daemon_serves_the_model_and_matches_the_pipeline() {
 
 /// The default (fused) answer: every pixel whose sensor depth is valid and whose class is
 /// background or diffuse comes back with exactly the sensor's depth (u16 in, f32 out); every
-/// other pixel is the model's, and the source map says which is which.
+/// hole is the model's, and the source map says which is which.
 #[test]
 fn fused_output_keeps_the_sensor_depth_where_it_can_be_trusted() {
     let service = unique_service("fused");
@@ -103,15 +103,23 @@ fn fused_output_keeps_the_sensor_depth_where_it_can_be_trusted() {
     let source = done.source_map.as_deref().unwrap();
     let (mut kept, mut inserted) = (0, 0);
     for i in 0..(w * h) as usize {
-        let trusted = depth_mm[i] > 0 && classes[i] <= 1;
+        let sensor_m = depth_mm[i] as f32 * 0.001;
         assert!(done.depth_m[i].is_finite(), "pixel {i} has no depth");
-        if trusted {
-            assert_eq!(done.depth_m[i], depth_mm[i] as f32 * 0.001, "pixel {i}");
+        if depth_mm[i] == 0 {
+            assert_eq!(source[i], 1, "pixel {i}");
+            inserted += 1;
+        } else if classes[i] <= 1 {
+            assert_eq!(done.depth_m[i], sensor_m, "pixel {i}");
             assert_eq!(source[i], 0, "pixel {i}");
             kept += 1;
         } else {
-            assert_eq!(source[i], 1, "pixel {i}");
-            inserted += 1;
+            // Transparent or specular with a reading: the sensor's, unless the network sees a
+            // surface in front of it (FusionSettings::see_through_m) and is sure of the class.
+            match source[i] {
+                0 => assert_eq!(done.depth_m[i], sensor_m, "pixel {i}"),
+                1 => {}
+                s => panic!("pixel {i}: source {s}"),
+            }
         }
     }
     assert!(kept > 0 && inserted > 0, "kept {kept}, inserted {inserted}");
