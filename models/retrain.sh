@@ -7,7 +7,9 @@
 #   D. B's UNet with C's autoencoder on whole frames, object pixels weighted 4x;
 #   E. C's autoencoder with transparent/specular RGB pixels weighted 10x, and D's UNet on it;
 #   F. E's UNet fine-tuned with a per-image object RMSE term added to the loss, and the
-#      checkpoint chosen on a validation set.
+#      checkpoint chosen on a validation set;
+#   G. F's autoencoder fine-tuned for grey-level class maps, and F's UNet trained for the
+#      class map with a context border: latent-space losses, then 50 pixel-space steps.
 # Every stage checkpoints; rerunning the script after an interruption resumes. The last call
 # of each stage always runs (with --resume): when its steps are done it only rewrites the
 # stage's model/ folder, which an interruption may have left half-written.
@@ -121,8 +123,44 @@ for c in "$WORK"/unet9/checkpoint-*; do eval_val "$c" "$WORK/eval9/$(basename "$
 chosen=$(cargo run --release -q -p didsee-lab --example choose_checkpoint -- \
     "$WORK/eval9/start" "$WORK"/eval9/checkpoint-*)
 
+# G. F's autoencoder fine-tuned with palette objects weighted 5x (grey-level palette, the
+#    one `train-vae` paints), then F's UNet on it with `context_pad_px` 16: 1000 latent-space
+#    steps on 320x192 crops, 1000 on 128x128 crops placed on objects, then 50 pixel-space
+#    steps with the object RMSE term (the step chosen on validation frames and the OpenNI2
+#    frame of tests/fixtures/openni-bookshelf).
+reached "$WORK/vae10" 200 || $didsee train-vae --data "$WORK/train" --init "$WORK/unet9/$chosen" \
+    --out "$WORK/vae10" --steps 200 --batch 2 --crop 128x128 --lr 5e-4 --output-weight 4 \
+    --rgb-object-weight 10 --palette-object-weight 5 --object-crops 0.5 --checkpoint-every 100 \
+    $(resume "$WORK/vae10")
+$didsee train-vae --data "$WORK/train" --out "$WORK/vae10" --steps 240 --batch 2 \
+    --crop 320x192 --lr 2.5e-4 --output-weight 4 --rgb-object-weight 10 \
+    --palette-object-weight 5 --object-crops 0.5 --checkpoint-every 20 --resume
+if [ ! -d "$WORK/init10" ]; then
+  rm -rf "$WORK/init10.partial"
+  model_with_vae "$WORK/unet9/$chosen" "$WORK/vae10/model" "$WORK/init10.partial"
+  rm -f "$WORK/init10.partial/optimizer.safetensors" "$WORK/init10.partial/trainer_state.json"
+  python3 - "$WORK/init10.partial/didsee.json" <<'PY'
+import json, sys
+d = json.load(open(sys.argv[1]))
+d["palette"] = [[0, 0, 0], [85, 85, 85], [170, 170, 170], [255, 255, 255]]
+d["context_pad_px"] = 16
+json.dump(d, open(sys.argv[1], "w"), indent=2)
+PY
+  mv "$WORK/init10.partial" "$WORK/init10"
+fi
+latent() { $didsee train --data "$WORK/train" --loss-space latent --lr 2e-4 --object-weight 2 \
+    --semantic-object-weight 4 --checkpoint-every 250 --keep-checkpoints 20 "$@"; }
+latent --init "$WORK/init10" --out "$WORK/unet10" --steps 1000 --batch 2 --crop 320x192 \
+    --semantic-weight 1 $(resume "$WORK/unet10")
+latent --init "$WORK/unet10/model" --out "$WORK/unet11" --steps 2000 --batch 4 \
+    --crop 128x128 --object-crops 0.7 --semantic-weight 2 --seed 2 $(resume "$WORK/unet11")
+$didsee train --data "$WORK/train" --init "$WORK/unet11/model" --out "$WORK/unet12" \
+    --steps 50 --batch 2 --crop 320x192 --lr 1e-4 --object-weight 4 --semantic-weight 0.5 \
+    --semantic-object-weight 4 --object-rmse-weight 1 --checkpoint-every 50 --seed 3 \
+    $(resume "$WORK/unet12")
+
 rm -rf models/embedded
-cp -r "$WORK/unet9/$chosen" models/embedded
+cp -r "$WORK/unet12/model" models/embedded
 rm -f models/embedded/optimizer.safetensors models/embedded/trainer_state.json
 echo "models/embedded updated; rebuild (cargo build --release -p didsee-service) to embed it, then:"
-echo "  $didsee eval --dataset synthetic --root $WORK/heldout --backend didsee,fill --out $WORK/eval"
+echo "  $didsee eval --dataset synthetic --root $WORK/heldout --backend didsee,didsee:model,fill --out $WORK/eval"
