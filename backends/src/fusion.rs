@@ -53,6 +53,10 @@ pub struct FusionSettings {
     /// times (z / 1 m)^2, the way a depth camera's noise grows; elsewhere the sensor's
     /// reading stays. `None`: the class map alone decides.
     pub see_through_m: Option<f32>,
+    /// The transparent and specular area of the class map is shrunk by this many pixels
+    /// before use: the decoded class map is blurred across an object's outline, and there
+    /// the sensor usually reads the surface right.
+    pub erode_px: usize,
 }
 
 impl Default for FusionSettings {
@@ -63,6 +67,7 @@ impl Default for FusionSettings {
             min_ring_pixels: 8,
             class_margin: 1.0,
             see_through_m: Some(0.02),
+            erode_px: 4,
         }
     }
 }
@@ -118,6 +123,15 @@ pub fn fuse(
 ) -> usize {
     let n = sensor_m.len();
     let height = n.checked_div(width).unwrap_or(0);
+    let untrusted: Vec<bool> = if settings.erode_px > 0 && untrusted.len() == n {
+        let depth = depth_into_regions(untrusted, width, height, settings.erode_px);
+        depth
+            .iter()
+            .map(|&d| d > settings.erode_px as u32)
+            .collect()
+    } else {
+        untrusted.to_vec()
+    };
     let inserted: Vec<bool> = (0..n)
         .map(|i| !sensor_m[i].is_finite() || untrusted.get(i).copied().unwrap_or(false))
         .collect();
@@ -286,15 +300,12 @@ mod tests {
         let model = [0.5; 6];
         let classes: Vec<bool> = [0, 1, 0, 2, 0, 3].map(is_untrusted_class).to_vec();
         let (mut out, mut src) = (Vec::new(), Vec::new());
-        let taken = fuse(
-            &sensor,
-            &model,
-            &classes,
-            3,
-            &FusionSettings::default(),
-            &mut out,
-            &mut src,
-        );
+        // Single class pixels: not shrunk away.
+        let settings = FusionSettings {
+            erode_px: 0,
+            ..FusionSettings::default()
+        };
+        let taken = fuse(&sensor, &model, &classes, 3, &settings, &mut out, &mut src);
         assert_eq!(taken, 3);
         assert_eq!((out[0], out[1], out[4]), (1.0, 1.1, 1.4));
         assert_eq!(src, vec![0, 0, 1, 1, 0, 1]);
@@ -370,6 +381,7 @@ mod tests {
         let (mut out, mut src) = (Vec::new(), Vec::new());
         let settings = FusionSettings {
             min_ring_pixels: 1,
+            erode_px: 0,
             ..FusionSettings::default()
         };
         assert_eq!(
@@ -384,6 +396,7 @@ mod tests {
         let settings = FusionSettings {
             see_through_m: Some(0.01),
             min_ring_pixels: 100,
+            erode_px: 0,
             ..FusionSettings::default()
         };
         fuse(&near, &[1.19; 5], &glass, 5, &settings, &mut out, &mut src);
@@ -412,6 +425,38 @@ mod tests {
         };
         fuse(&sensor, &model, &glass, 5, &settings, &mut out, &mut src);
         assert_eq!(src, [0, 1, 1, 1, 0]);
+    }
+
+    #[test]
+    fn the_class_map_is_shrunk_before_use() {
+        // An 11x11 table at 1 m read right by the sensor, a 7x7 "glass" patch in the class
+        // map, the network 0.5 m nearer everywhere: shrunk by 2 px, only the inner 3x3 of
+        // the patch takes the network's depth.
+        let w = 11;
+        let sensor = vec![1.0f32; w * w];
+        let glass: Vec<bool> = (0..w * w)
+            .map(|i| (2..9).contains(&(i % w)) && (2..9).contains(&(i / w)))
+            .collect();
+        let settings = FusionSettings {
+            erode_px: 2,
+            min_ring_pixels: usize::MAX,
+            ..FusionSettings::default()
+        };
+        let (mut out, mut src) = (Vec::new(), Vec::new());
+        let taken = fuse(
+            &sensor,
+            &[0.5; 121],
+            &glass,
+            w,
+            &settings,
+            &mut out,
+            &mut src,
+        );
+        assert_eq!(taken, 9);
+        for (i, &s) in src.iter().enumerate() {
+            let inner = (4..7).contains(&(i % w)) && (4..7).contains(&(i / w));
+            assert_eq!(s, u8::from(inner), "pixel {i}");
+        }
     }
 
     #[test]

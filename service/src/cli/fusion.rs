@@ -14,6 +14,10 @@ pub struct FusionArgs {
     /// the whole region is shifted).
     #[arg(long, default_value_t = FusionSettings::default().fade_px)]
     pub fusion_fade_px: usize,
+    /// Fusion: shrink the class map's transparent and specular area by this many pixels
+    /// before use (its outline is blurred).
+    #[arg(long, default_value_t = FusionSettings::default().erode_px)]
+    pub fusion_erode_px: usize,
     /// Fusion: how much nearer a transparent or specular colour than a background or diffuse
     /// one a pixel of the decoded class image must be before the sensor's depth there is
     /// replaced (0: the class map as it is; more trusts the sensor where the class map is
@@ -33,6 +37,7 @@ impl FusionArgs {
         FusionSettings {
             ring_px: self.fusion_ring_px,
             fade_px: self.fusion_fade_px,
+            erode_px: self.fusion_erode_px,
             class_margin: self.fusion_class_margin,
             see_through_m: self.fusion_see_through_m.0,
             ..FusionSettings::default()
