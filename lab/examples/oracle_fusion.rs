@@ -57,18 +57,20 @@ fn main() -> Result<()> {
     let range = dataset.range();
     let mut rules: Vec<(String, FusionSettings)> = Vec::new();
     for (fade_px, min_ring_pixels) in [(0, 8), (2, 8), (4, 8), (0, usize::MAX)] {
-        for t in [None, Some(0.01)] {
+        for t in [None, FusionSettings::default().see_through_m] {
             let align = if min_ring_pixels == usize::MAX {
                 "no offset".to_string()
             } else {
                 format!("offset fading over {fade_px} px")
             };
-            let see = t.map_or("off".to_string(), |m| format!("{m} m"));
+            let see = t.map_or("off".to_string(), |m| format!("{m} m at 1 m"));
             let name = format!("{align}, see-through {see}");
+            // The ground-truth class map has sharp outlines: nothing to shrink.
             let settings = FusionSettings {
                 see_through_m: t,
                 fade_px,
                 min_ring_pixels,
+                erode_px: 0,
                 ..FusionSettings::default()
             };
             rules.push((name, settings));
@@ -96,31 +98,20 @@ fn main() -> Result<()> {
         model_all.add(image_metrics(&out.depth_m, &sample.gt_depth_m, &all));
         model_object.add(image_metrics(&out.depth_m, &sample.gt_depth_m, &object));
         let untrusted: Vec<bool> = classes.iter().map(|&c| is_untrusted_class(c)).collect();
-        for ((_, settings), (a, o)) in rules.iter().zip(&mut results) {
-            fuse(
-                &input_m,
-                &out.depth_m,
-                &untrusted,
-                sample.width,
-                settings,
-                &mut fused,
-                &mut source,
-            );
-            a.add(image_metrics(&fused, &sample.gt_depth_m, &all));
-            o.add(image_metrics(&fused, &sample.gt_depth_m, &object));
-        }
-        for ((_, settings), (a, o)) in rules.iter().zip(&mut holes_only) {
-            fuse(
-                &input_m,
-                &out.depth_m,
-                &[],
-                sample.width,
-                settings,
-                &mut fused,
-                &mut source,
-            );
-            a.add(image_metrics(&fused, &sample.gt_depth_m, &all));
-            o.add(image_metrics(&fused, &sample.gt_depth_m, &object));
+        for (classes, means) in [(&untrusted[..], &mut results), (&[][..], &mut holes_only)] {
+            for ((_, settings), (a, o)) in rules.iter().zip(means.iter_mut()) {
+                fuse(
+                    &input_m,
+                    &out.depth_m,
+                    classes,
+                    sample.width,
+                    settings,
+                    &mut fused,
+                    &mut source,
+                );
+                a.add(image_metrics(&fused, &sample.gt_depth_m, &all));
+                o.add(image_metrics(&fused, &sample.gt_depth_m, &object));
+            }
         }
     }
     println!(
