@@ -249,7 +249,8 @@ fn synth_train_vae_init_train_and_resume_make_a_servable_model() {
     // The ablation's baseline: diffusion training without the semantic enhancer, on the
     // original schedule; the checkpoints say so and load as such.
     let diffusion_run = t.join("diffusion-run");
-    let diffusion = |extra: &[&str]| {
+    // Two steps of `didsee train` from `init` into `out`, with `extra` options.
+    let short_run = |out: &Path, extra: &[&str]| {
         let mut args = vec![
             "train",
             "--data",
@@ -257,20 +258,21 @@ fn synth_train_vae_init_train_and_resume_make_a_servable_model() {
             "--init",
             p(&init),
             "--out",
-            p(&diffusion_run),
+            p(out),
             "--steps",
             "2",
             "--batch",
             "2",
             "--crop",
             "64x64",
-            "--lr",
-            "1e-3",
-            "--objective",
-            "diffusion",
         ];
         args.extend(extra);
         didsee(&args)
+    };
+    let diffusion = |extra: &[&str]| {
+        let mut args = vec!["--lr", "1e-3", "--objective", "diffusion"];
+        args.extend(extra);
+        short_run(&diffusion_run, &args)
     };
     let o = diffusion(&[]);
     assert!(!o.status.success());
@@ -311,25 +313,7 @@ fn synth_train_vae_init_train_and_resume_make_a_servable_model() {
 
     // Losses against the encoder's latents: logged as such, refused with the pixel-only term.
     let latent_run = t.join("latent-run");
-    let latent = |extra: &[&str]| {
-        let mut args = vec![
-            "train",
-            "--data",
-            p(&data),
-            "--init",
-            p(&init),
-            "--out",
-            p(&latent_run),
-            "--steps",
-            "2",
-            "--batch",
-            "2",
-            "--crop",
-            "64x64",
-        ];
-        args.extend(extra);
-        didsee(&args)
-    };
+    let latent = |extra: &[&str]| short_run(&latent_run, extra);
     let o = latent(&["--loss-space", "latent", "--object-rmse-weight", "1"]);
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);

@@ -376,6 +376,22 @@ mod tests {
         UNetTrainer::load_with(ModelSource::Dir(dir), &Device::Cpu, &options).unwrap()
     }
 
+    /// The names of the variables whose gradient is missing, zero or not finite.
+    fn without_gradient<'a>(
+        vars: &'a [(String, candle_core::Var)],
+        grads: &candle_core::backprop::GradStore,
+    ) -> Vec<&'a String> {
+        vars.iter()
+            .filter(|(_, v)| {
+                grads.get(v.as_tensor()).is_none_or(|g| {
+                    let s: f32 = g.abs().unwrap().sum_all().unwrap().to_scalar().unwrap();
+                    s == 0.0 || !s.is_finite()
+                })
+            })
+            .map(|(n, _)| n)
+            .collect()
+    }
+
     /// Deterministic noise of any shape.
     fn noise(dims: &[usize]) -> Result<Tensor> {
         let n: usize = dims.iter().product();
@@ -412,16 +428,7 @@ mod tests {
         let steps = [37, 801];
         let first = t.diffusion_losses(&b, &steps, &mut noise).unwrap();
         let grads = first.total.backward().unwrap();
-        let bad: Vec<&String> = vars
-            .iter()
-            .filter(|(_, v)| {
-                grads.get(v.as_tensor()).is_none_or(|g| {
-                    let s: f32 = g.abs().unwrap().sum_all().unwrap().to_scalar().unwrap();
-                    s == 0.0 || !s.is_finite()
-                })
-            })
-            .map(|(n, _)| n)
-            .collect();
+        let bad = without_gradient(&vars, &grads);
         assert!(
             bad.is_empty(),
             "{} of {} without gradient: {bad:?}",
@@ -459,16 +466,7 @@ mod tests {
         let first = t.losses(&b).unwrap();
         assert_eq!(first.object_rmse, 0.0);
         let grads = first.total.backward().unwrap();
-        let without: Vec<&String> = vars
-            .iter()
-            .filter(|(_, v)| {
-                grads.get(v.as_tensor()).is_none_or(|g| {
-                    let s: f32 = g.abs().unwrap().sum_all().unwrap().to_scalar().unwrap();
-                    s == 0.0 || !s.is_finite()
-                })
-            })
-            .map(|(n, _)| n)
-            .collect();
+        let without = without_gradient(&vars, &grads);
         assert!(without.is_empty(), "without gradient: {without:?}");
         let cfg = AdamWConfig {
             lr: 2e-3,
