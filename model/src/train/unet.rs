@@ -137,8 +137,7 @@ impl UNetTrainer {
                 &batch.semantic_gt,
                 &batch.semantic_valid,
             )?;
-            semantic = term.to_scalar::<f32>()?;
-            total = (total + (term * self.semantic_weight)?)?;
+            (total, semantic) = self.with_semantic(total, term)?;
         }
         Ok(StepLosses {
             total,
@@ -146,6 +145,12 @@ impl UNetTrainer {
             semantic,
             object_rmse,
         })
+    }
+
+    /// `total` plus the weighted semantic term, and the term's value for the log.
+    fn with_semantic(&self, total: Tensor, term: Tensor) -> Result<(Tensor, f32)> {
+        let value = term.to_scalar::<f32>()?;
+        Ok(((total + (term * self.semantic_weight)?)?, value))
     }
 
     /// [`LossSpace::Latent`]: `depth` and `semantic` are latent L1s, `object_rmse` is 0.
@@ -181,8 +186,7 @@ impl UNetTrainer {
         let mut semantic = 0.0;
         if self.model.tasks() >= 2 {
             let term = masked_l1(&x0.narrow(0, n, n)?, &part(3)?, &weights.narrow(0, n, n)?)?;
-            semantic = term.to_scalar::<f32>()?;
-            total = (total + (term * self.semantic_weight)?)?;
+            (total, semantic) = self.with_semantic(total, term)?;
         }
         Ok(StepLosses {
             total,
