@@ -8,6 +8,10 @@
 //!   operation before they sleep. On a 2-core machine, with gemm's two threads also there,
 //!   that spinning takes a core from the thread that has the next operation to run. candle
 //!   reads `CANDLE_BARRIER_POOL_SPIN_LIMIT` when the pool starts.
+//! - **The thread count.** Unless `RAYON_NUM_THREADS` is set, candle works out its thread
+//!   count again for every matrix product, reading `/proc/cpuinfo` each time (about 180
+//!   times per 320x240 request). Setting it to the count candle would choose (one per physical
+//!   core) makes that one read at start; the kernels' own rayon pool takes the same count.
 //!
 //! docs/measurements.md has the runs that measured both settings.
 //!
@@ -23,6 +27,9 @@ pub const MALLOC_TUNABLES: &str =
 
 /// candle's pool workers sleep at once after each operation.
 pub const CANDLE_SPIN: (&str, &str) = ("CANDLE_BARRIER_POOL_SPIN_LIMIT", "0");
+
+/// The variable both candle and rayon read their thread count from.
+pub const THREADS_VAR: &str = "RAYON_NUM_THREADS";
 
 /// Set on the re-executed process, so it never re-executes again, even where the loader
 /// drops `GLIBC_TUNABLES` (setuid binaries).
@@ -63,6 +70,10 @@ pub fn reexec_tuned() {
         }
         if std::env::var_os(CANDLE_SPIN.0).is_none() {
             set.push((CANDLE_SPIN.0, CANDLE_SPIN.1.to_string()));
+        }
+        if std::env::var_os(THREADS_VAR).is_none() {
+            let threads = candle_core::utils::get_num_threads();
+            set.push((THREADS_VAR, threads.to_string()));
         }
         if set.is_empty() {
             return;
