@@ -32,8 +32,10 @@ impl ConvShape {
 
 /// Output channels computed together: each input value loaded is used this many times.
 const CO_BLOCK: usize = 4;
-/// Output columns per register tile.
-const X_BLOCK: usize = 8;
+/// Output columns per register tile (two AVX2 registers per channel): each broadcast weight
+/// serves this many columns. 16 against 8 made the autoencoder's 3- to 16-channel layers
+/// 1.3-1.7x faster (docs/measurements.md).
+const X_BLOCK: usize = 16;
 /// Output rows per parallel task.
 const ROW_BLOCK: usize = 8;
 
@@ -41,16 +43,18 @@ const ROW_BLOCK: usize = 8;
 /// and bottom and `s.padding` columns left, widened with zeros to `wp` columns, so the kernels'
 /// inner loops read without bounds branches.
 fn zero_padded(x: &[f32], s: ConvShape, wp: usize) -> Vec<f32> {
-    let hp = s.height + 2 * s.padding;
-    let mut xp = vec![0f32; s.batch * s.cin * hp * wp];
-    for (src, dst) in x
-        .chunks_exact(s.height * s.width)
-        .zip(xp.chunks_exact_mut(hp * wp))
-    {
-        for (y, row) in src.chunks_exact(s.width).enumerate() {
-            let d = (y + s.padding) * wp + s.padding;
-            dst[d..d + s.width].copy_from_slice(row);
+    let (p, hp) = (s.padding, s.height + 2 * s.padding);
+    // Written once, in order: zeroing the whole buffer first cost as much as the copy.
+    let mut xp = Vec::with_capacity(s.batch * s.cin * hp * wp);
+    let zeros = |xp: &mut Vec<f32>, n: usize| xp.resize(xp.len() + n, 0.0);
+    for src in x.chunks_exact(s.height * s.width) {
+        zeros(&mut xp, p * wp);
+        for row in src.chunks_exact(s.width) {
+            zeros(&mut xp, p);
+            xp.extend_from_slice(row);
+            zeros(&mut xp, wp - p - s.width);
         }
+        zeros(&mut xp, p * wp);
     }
     xp
 }
@@ -61,7 +65,7 @@ fn zero_padded(x: &[f32], s: ConvShape, wp: usize) -> Vec<f32> {
 /// The input is copied once into zero-padded planes so the inner loop has no bounds
 /// branches; a tile of `CO_BLOCK` output channels x `X_BLOCK` columns stays in registers
 /// while it accumulates over every input channel and kernel tap. Tasks are
-/// (sample, channel block, row block); each fills its own buffer, scattered afterwards.
+/// (sample, channel block, row block); each writes its rows of the output in place.
 pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
     let (ho, wo) = s.out_size();
     let (k, st) = (s.kernel, s.stride);
@@ -84,9 +88,26 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
         }
     }
     let row_blocks = ho.div_ceil(ROW_BLOCK);
-    let tasks: Vec<(usize, usize, usize)> = (0..s.batch)
-        .flat_map(|b| (0..blocks).flat_map(move |cb| (0..row_blocks).map(move |rb| (b, cb, rb))))
+    let plane_out = ho * wo;
+    let mut out = vec![0f32; s.batch * s.cout * plane_out];
+    // Every output plane in pieces of `ROW_BLOCK` rows, indexed [b][co][rb]; a task takes the
+    // pieces of its channel block and writes them in place.
+    let mut pieces: Vec<Option<&mut [f32]>> = out
+        .chunks_mut(plane_out.max(1))
+        .flat_map(|plane| plane.chunks_mut((ROW_BLOCK * wo).max(1)))
+        .map(Some)
         .collect();
+    let mut tasks = Vec::with_capacity(s.batch * blocks * row_blocks);
+    for b in 0..s.batch {
+        for cb in 0..blocks {
+            for rb in 0..row_blocks {
+                let lanes: Vec<&mut [f32]> = (cb * CO_BLOCK..((cb + 1) * CO_BLOCK).min(s.cout))
+                    .filter_map(|co| pieces[(b * s.cout + co) * row_blocks + rb].take())
+                    .collect();
+                tasks.push((b, cb, rb, lanes));
+            }
+        }
+    }
     let plan = ConvPlan {
         s,
         xp: &xp,
@@ -97,24 +118,9 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
         hp,
         wp,
     };
-    let tiles: Vec<Vec<f32>> = tasks
-        .par_iter()
-        .map(|&(b, cb, rb)| conv_tile(&plan, b, cb, rb))
-        .collect();
-    let plane_out = ho * wo;
-    let mut out = vec![0f32; s.batch * s.cout * plane_out];
-    for (&(b, cb, rb), tile) in tasks.iter().zip(&tiles) {
-        let (y0, y1) = (rb * ROW_BLOCK, ((rb + 1) * ROW_BLOCK).min(ho));
-        let rows = (y1 - y0) * wo;
-        for lane in 0..CO_BLOCK {
-            let co = cb * CO_BLOCK + lane;
-            if co >= s.cout {
-                break;
-            }
-            let at = (b * s.cout + co) * plane_out + y0 * wo;
-            out[at..at + rows].copy_from_slice(&tile[lane * rows..(lane + 1) * rows]);
-        }
-    }
+    tasks
+        .into_par_iter()
+        .for_each(|(b, cb, rb, mut lanes)| conv_tile(&plan, b, cb, rb, &mut lanes));
     out
 }
 
@@ -133,26 +139,31 @@ struct ConvPlan<'a> {
 }
 
 /// One parallel task of [`conv2d`]: `CO_BLOCK` output channels of `ROW_BLOCK` rows of sample
-/// `b`. Compiled for AVX-512 and AVX2 as well as the baseline and picked at run time (the
+/// `b`, written into `lanes` (those rows of each channel below Cout). Compiled for AVX-512 and AVX2 as well as the baseline and picked at run time (the
 /// register tile is 8 columns wide). The sums keep their order in every version; the AVX
 /// versions fuse each multiply-add (one rounding instead of two).
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl+fma", "x86_64+avx2+fma"))]
-fn conv_tile<'a>(p: &ConvPlan<'a>, b: usize, cb: usize, rb: usize) -> Vec<f32> {
+fn conv_tile<'a>(p: &ConvPlan<'a>, b: usize, cb: usize, rb: usize, lanes: &mut [&mut [f32]]) {
     if selected_target!().supports_feature_str("fma") {
-        conv_tile_with::<true>(p, b, cb, rb)
+        conv_tile_with::<true>(p, b, cb, rb, lanes)
     } else {
-        conv_tile_with::<false>(p, b, cb, rb)
+        conv_tile_with::<false>(p, b, cb, rb, lanes)
     }
 }
 
 #[inline(always)]
-fn conv_tile_with<const FUSED: bool>(p: &ConvPlan, b: usize, cb: usize, rb: usize) -> Vec<f32> {
+fn conv_tile_with<const FUSED: bool>(
+    p: &ConvPlan,
+    b: usize,
+    cb: usize,
+    rb: usize,
+    lanes: &mut [&mut [f32]],
+) {
     let (s, xp, wb, bias) = (p.s, p.xp, p.wb, p.bias);
     let (ho, wo, hp, wp) = (p.ho, p.wo, p.hp, p.wp);
     let (k, st) = (s.kernel, s.stride);
     let kk = k * k;
     let (y0, y1) = (rb * ROW_BLOCK, ((rb + 1) * ROW_BLOCK).min(ho));
-    let mut tile = vec![0f32; CO_BLOCK * (y1 - y0) * wo];
     let w_blk = &wb[cb * s.cin * kk * CO_BLOCK..(cb + 1) * s.cin * kk * CO_BLOCK];
     let mut init = [0f32; CO_BLOCK];
     for (lane, v) in init.iter_mut().enumerate() {
@@ -191,13 +202,12 @@ fn conv_tile_with<const FUSED: bool>(p: &ConvPlan, b: usize, cb: usize, rb: usiz
                 }
             }
             let n = X_BLOCK.min(wo - x0);
-            for (lane, a) in acc.iter().enumerate() {
-                let at = (lane * (y1 - y0) + (oy - y0)) * wo + x0;
-                tile[at..at + n].copy_from_slice(&a[..n]);
+            let at = (oy - y0) * wo + x0;
+            for (dst, a) in lanes.iter_mut().zip(&acc) {
+                dst[at..at + n].copy_from_slice(&a[..n]);
             }
         }
     }
-    tile
 }
 
 /// a * b + c, as one fused instruction where `FUSED` (set by a multiversioned kernel whose

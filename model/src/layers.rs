@@ -683,6 +683,8 @@ mod tests {
                 (3, 1, 1, 1, 1),
             ],
         );
+        // A last channel block that is not full, rows that end mid-tile.
+        assert_conv_matches_candle(3, 6, &[(3, 1, 1, 11, 100), (3, 2, 1, 9, 101)]);
     }
 
     /// Wide inputs (more taps than the direct kernel takes) go through im2col + gemm: the
