@@ -104,6 +104,18 @@ impl Conv2d {
         {
             return self.forward_im2col(x);
         }
+        if cpu_f32
+            && !training
+            && kh == 1
+            && kw == 1
+            && xc == cin
+            && c.groups == 1
+            && c.dilation == 1
+            && c.stride == 1
+            && c.padding == 0
+        {
+            return self.forward_pointwise(x);
+        }
         let y = x.conv2d(&self.weight, c.padding, c.stride, c.dilation, c.groups)?;
         Ok(match &self.bias {
             Some(bias) => y.broadcast_add(&bias.reshape((1, cout, 1, 1))?)?,
@@ -172,6 +184,23 @@ impl Conv2d {
             _ => y,
         };
         Ok(y.reshape((b, cout, ho, wo))?)
+    }
+
+    /// Inference of a 1x1 convolution: the input planes are already the gemm's columns, so
+    /// one gemm per sample (candle's 1x1 convolution ran at a third of the gemm's speed here).
+    fn forward_pointwise(&self, x: &Tensor) -> Result<Tensor> {
+        let (cout, cin, _, _) = self.weight.dims4()?;
+        let (b, _, h, w) = x.dims4()?;
+        let y = self
+            .weight
+            .reshape((1, cout, cin))?
+            .broadcast_as((b, cout, cin))?
+            .matmul(&x.contiguous()?.reshape((b, cin, h * w))?)?;
+        let y = match &self.bias {
+            Some(bias) => y.broadcast_add(&bias.reshape((1, cout, 1))?)?,
+            None => y,
+        };
+        Ok(y.reshape((b, cout, h, w))?)
     }
 
     /// Inference of a layer whose columns would pass [`IM2COL_BAND_VALUES`]: one gemm per
@@ -698,6 +727,13 @@ mod tests {
         );
         const { assert!(96 * 96 * 9 > FOLD_BIAS_MAX_WEIGHTS) };
         assert_conv_matches_candle(96, 96, &[(3, 1, 1, 6, 5), (3, 2, 1, 7, 6)]);
+    }
+
+    /// Narrow 1x1 convolutions (the UNet's shortcuts) are one gemm per sample; a strided or
+    /// padded 1x1 still goes through candle.
+    #[test]
+    fn pointwise_convolution_matches_candle() {
+        assert_conv_matches_candle(20, 6, &[(1, 1, 0, 7, 9), (1, 2, 0, 7, 9), (1, 1, 1, 5, 6)]);
     }
 
     /// Columns past [`IM2COL_BAND_VALUES`] go band by band: through `forward` (one band per
