@@ -392,6 +392,7 @@ pub(crate) fn sum8(xs: &[f32]) -> f32 {
 
 /// Mean and 1/sqrt(variance + eps) of one (sample, group) block, with f64 sums. Eight
 /// independent accumulators, so the additions pipeline instead of waiting on each other.
+#[inline(always)]
 fn group_stats(xs: &[f32], eps: f64) -> (f64, f64) {
     let (mut sums, mut sqs) = ([0f64; 8], [0f64; 8]);
     let mut chunks = xs.chunks_exact(8);
@@ -434,27 +435,52 @@ pub fn group_norm(
         .enumerate()
         .for_each(|(bg, (o, xs))| {
             let g = bg % groups;
-            let (mean, rstd) = group_stats(xs, eps);
-            for c in 0..per_group {
-                let ch = g * per_group + c;
-                let a = (rstd * weight[ch] as f64) as f32;
-                let b = (bias[ch] as f64 - mean * rstd * weight[ch] as f64) as f32;
-                let range = c * spatial..(c + 1) * spatial;
-                let pairs = o[range.clone()].iter_mut().zip(&xs[range]);
-                // Two loops, not a branch per element, so each one vectorises.
-                if silu {
-                    for (y, &v) in pairs {
-                        let t = a * v + b;
-                        *y = t / (1.0 + exp(-t));
-                    }
-                } else {
-                    for (y, &v) in pairs {
-                        *y = a * v + b;
-                    }
-                }
-            }
+            let channels = g * per_group..(g + 1) * per_group;
+            let norm = GroupAffine {
+                spatial,
+                eps,
+                weight: &weight[channels.clone()],
+                bias: &bias[channels],
+                silu,
+            };
+            normalise_group(&norm, o, xs);
         });
     out
+}
+
+/// What [`normalise_group`] needs of one group: its channels' scale and shift.
+struct GroupAffine<'a> {
+    spatial: usize,
+    eps: f64,
+    weight: &'a [f32],
+    bias: &'a [f32],
+    silu: bool,
+}
+
+/// One (sample, group) of [`group_norm`]: its statistics, then every channel's output.
+/// Compiled for AVX-512 and AVX2 as well as the baseline and picked at run time; the same
+/// operations in the same order in every version (no fused multiply-add), so the results
+/// are too.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2"))]
+fn normalise_group(p: &GroupAffine, o: &mut [f32], xs: &[f32]) {
+    let (mean, rstd) = group_stats(xs, p.eps);
+    for (c, (&w, &bias)) in p.weight.iter().zip(p.bias).enumerate() {
+        let a = (rstd * w as f64) as f32;
+        let b = (bias as f64 - mean * rstd * w as f64) as f32;
+        let range = c * p.spatial..(c + 1) * p.spatial;
+        let pairs = o[range.clone()].iter_mut().zip(&xs[range]);
+        // Two loops, not a branch per element, so each one vectorises.
+        if p.silu {
+            for (y, &v) in pairs {
+                let t = a * v + b;
+                *y = t / (1.0 + exp(-t));
+            }
+        } else {
+            for (y, &v) in pairs {
+                *y = a * v + b;
+            }
+        }
+    }
 }
 
 /// Gradient of [`conv2d`] with respect to its input, `[B, Cin, H, W]`, from the output
