@@ -15,12 +15,14 @@ use rayon::prelude::*;
 
 use crate::kernels::{exp, sum8};
 
-/// Query rows that share each loaded key and value (a register tile).
-const ROWS: usize = 4;
+/// Query rows that share each loaded key and value (a register tile): 6 rows x 16 keys are
+/// 12 AVX2 accumulators, enough independent multiply-adds to cover their latency (4 rows
+/// were 8; docs/measurements.md).
+const ROWS: usize = 6;
 /// Keys per block: the block's keys (transposed) and values stay in the L1 / L2 cache.
 const KEYS: usize = 256;
-/// Query rows per parallel task.
-const TASK_ROWS: usize = 32;
+/// Query rows per parallel task, a multiple of [`ROWS`].
+const TASK_ROWS: usize = 36;
 
 /// One (sample, head) pair's keys and values.
 struct Head<'a> {
@@ -360,8 +362,9 @@ mod tests {
 
     #[test]
     fn large_scores_do_not_overflow() {
-        // Scores of several hundred: the running maximum keeps every exponential <= 1.
-        let (n, m, d) = (4, 300, 16);
+        // Scores of several hundred: the running maximum keeps every exponential <= 1, in the
+        // register tile and in the loop for the rows left over.
+        let (n, m, d) = (ROWS + 1, 300, 16);
         let q = noise(n * d, 4, 30.0);
         let k = noise(m * d, 5, 30.0);
         let v = noise(m * d, 6, 1.0);
