@@ -139,9 +139,9 @@ struct ConvPlan<'a> {
 }
 
 /// One parallel task of [`conv2d`]: `CO_BLOCK` output channels of `ROW_BLOCK` rows of sample
-/// `b`, written into `lanes` (those rows of each channel below Cout). Compiled for AVX-512 and AVX2 as well as the baseline and picked at run time (the
-/// register tile is 8 columns wide). The sums keep their order in every version; the AVX
-/// versions fuse each multiply-add (one rounding instead of two).
+/// `b`, written into `lanes` (those rows of each channel below Cout). Compiled for AVX-512
+/// and AVX2 as well as the baseline and picked at run time. The sums keep their order in
+/// every version; the AVX versions fuse each multiply-add (one rounding instead of two).
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl+fma", "x86_64+avx2+fma"))]
 fn conv_tile<'a>(p: &ConvPlan<'a>, b: usize, cb: usize, rb: usize, lanes: &mut [&mut [f32]]) {
     if selected_target!().supports_feature_str("fma") {

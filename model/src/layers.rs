@@ -6,7 +6,8 @@
 //!   passes (tested against candle's own): candle's im2col convolution and its composed
 //!   GroupNorm backward (strided reductions) were the slowest parts of both inference and
 //!   training here. Other convolutions with k > 1 run, in inference, this project's im2col and
-//!   one candle matmul per sample; in training, candle's convolution.
+//!   one candle matmul per sample, and 1x1 convolutions that matmul on the input itself; in
+//!   training, candle's convolution.
 //! - LayerNorm: candle's fused kernel, softmax (CPU f32): this project's
 //!   ([`kernels::softmax_rows`]), when no tensor in the op tracks a gradient;
 //!   differentiable formulations when one does, because the fused ones record NO backward and a
