@@ -307,6 +307,7 @@ fn daemon_runs_tuned_unless_the_user_chose() {
             .env_remove("DIDSEE_TUNED")
             .env_remove("GLIBC_TUNABLES")
             .env_remove("CANDLE_BARRIER_POOL_SPIN_LIMIT")
+            .env_remove("RAYON_NUM_THREADS")
             .envs(env.iter().copied());
         let p = Proc::spawn(cmd);
         p.expect_line("didsee: ready", Duration::from_secs(30));
@@ -324,6 +325,11 @@ fn daemon_runs_tuned_unless_the_user_chose() {
     assert!(env.contains("GLIBC_TUNABLES=glibc.malloc."), "{env}");
     assert!(ours.iter().all(|t| env.contains(t)), "{env}");
     assert!(has_line(&env, "CANDLE_BARRIER_POOL_SPIN_LIMIT=0"), "{env}");
+    let threads = env
+        .lines()
+        .find_map(|l| l.strip_prefix("RAYON_NUM_THREADS="))
+        .and_then(|n| n.parse::<usize>().ok());
+    assert!(threads.is_some_and(|n| n >= 1), "{env}");
     assert!(has_line(&env, "DIDSEE_TUNED=1"), "{env}");
     run_ok(loadgen(&[
         "roundtrip",
@@ -348,6 +354,7 @@ fn daemon_runs_tuned_unless_the_user_chose() {
         &[
             ("GLIBC_TUNABLES", "glibc.malloc.mmap_threshold=65536"),
             ("CANDLE_BARRIER_POOL_SPIN_LIMIT", "5"),
+            ("RAYON_NUM_THREADS", "1"),
         ],
     );
     assert!(
@@ -356,6 +363,7 @@ fn daemon_runs_tuned_unless_the_user_chose() {
     );
     assert!(!env.contains("trim_threshold"), "{env}");
     assert!(has_line(&env, "CANDLE_BARRIER_POOL_SPIN_LIMIT=5"), "{env}");
+    assert!(has_line(&env, "RAYON_NUM_THREADS=1"), "{env}");
     // Nothing to set: no re-execution.
     assert!(!env.contains("DIDSEE_TUNED"), "{env}");
 }
