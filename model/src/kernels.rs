@@ -8,6 +8,8 @@
 
 use multiversion::multiversion;
 use multiversion::target::selected_target;
+#[cfg(target_arch = "x86_64")]
+use pulp::{f32x8, x86::V3};
 use rayon::prelude::*;
 
 /// Geometry of a square-kernel 2-D convolution.
@@ -74,15 +76,16 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
     let wo_tiles = wo.div_ceil(X_BLOCK) * X_BLOCK;
     let wp = (s.width + 2 * s.padding).max((wo_tiles - 1) * st + k);
     let xp = zero_padded(x, s, wp);
-    // Weights as [co_block][ci][ky][kx][CO_BLOCK], zero for channels past Cout.
-    let blocks = s.cout.div_ceil(CO_BLOCK);
+    let co_block = tile_channels(s);
+    // Weights as [co_block][ci][ky][kx][co_block], zero for channels past Cout.
+    let blocks = s.cout.div_ceil(co_block);
     let kk = k * k;
-    let mut wb = vec![0f32; blocks * s.cin * kk * CO_BLOCK];
+    let mut wb = vec![0f32; blocks * s.cin * kk * co_block];
     for co in 0..s.cout {
         for ci in 0..s.cin {
             for t in 0..kk {
-                let (blk, lane) = (co / CO_BLOCK, co % CO_BLOCK);
-                wb[((blk * s.cin + ci) * kk + t) * CO_BLOCK + lane] =
+                let (blk, lane) = (co / co_block, co % co_block);
+                wb[((blk * s.cin + ci) * kk + t) * co_block + lane] =
                     weight[(co * s.cin + ci) * kk + t];
             }
         }
@@ -101,7 +104,7 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
     for b in 0..s.batch {
         for cb in 0..blocks {
             for rb in 0..row_blocks {
-                let lanes: Vec<&mut [f32]> = (cb * CO_BLOCK..((cb + 1) * CO_BLOCK).min(s.cout))
+                let lanes: Vec<&mut [f32]> = (cb * co_block..((cb + 1) * co_block).min(s.cout))
                     .filter_map(|co| pieces[(b * s.cout + co) * row_blocks + rb].take())
                     .collect();
                 tasks.push((b, cb, rb, lanes));
@@ -110,6 +113,7 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
     }
     let plan = ConvPlan {
         s,
+        co_block,
         xp: &xp,
         wb: &wb,
         bias,
@@ -127,6 +131,8 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
 /// What every output tile of one convolution reads.
 struct ConvPlan<'a> {
     s: ConvShape,
+    /// Output channels per tile: [`CO_BLOCK`], or [`WIDE_CO_BLOCK`] for the AVX2 tile.
+    co_block: usize,
     /// The zero-padded input.
     xp: &'a [f32],
     /// The weights as `[co_block][ci][ky][kx][CO_BLOCK]`.
@@ -144,6 +150,12 @@ struct ConvPlan<'a> {
 /// every version; the AVX versions fuse each multiply-add (one rounding instead of two).
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl+fma", "x86_64+avx2+fma"))]
 fn conv_tile<'a>(p: &ConvPlan<'a>, b: usize, cb: usize, rb: usize, lanes: &mut [&mut [f32]]) {
+    #[cfg(target_arch = "x86_64")]
+    if p.co_block == WIDE_CO_BLOCK {
+        if let Some(simd) = V3::try_new() {
+            return simd.vectorize(|| conv_tile_wide(simd, p, b, cb, rb, lanes));
+        }
+    }
     if selected_target!().supports_feature_str("fma") {
         conv_tile_with::<true>(p, b, cb, rb, lanes)
     } else {
@@ -165,6 +177,7 @@ fn conv_tile_with<const FUSED: bool>(
     let kk = k * k;
     let (y0, y1) = (rb * ROW_BLOCK, ((rb + 1) * ROW_BLOCK).min(ho));
     let w_blk = &wb[cb * s.cin * kk * CO_BLOCK..(cb + 1) * s.cin * kk * CO_BLOCK];
+    debug_assert_eq!(p.co_block, CO_BLOCK);
     let mut init = [0f32; CO_BLOCK];
     for (lane, v) in init.iter_mut().enumerate() {
         let co = cb * CO_BLOCK + lane;
@@ -205,6 +218,103 @@ fn conv_tile_with<const FUSED: bool>(
             let at = (oy - y0) * wo + x0;
             for (dst, a) in lanes.iter_mut().zip(&acc) {
                 dst[at..at + n].copy_from_slice(&a[..n]);
+            }
+        }
+    }
+}
+
+/// Output channels of the AVX2 tile for layers with many input channels: 6 channels x 16
+/// columns are 12 accumulator registers, and each tap loads 2 input vectors and 6 weights
+/// for 12 multiply-adds (the portable 4 x 16 tile does 8 for 6 loads).
+const WIDE_CO_BLOCK: usize = 6;
+
+/// Bytes that one output row of the wide tile reads, at most: three padded input rows of
+/// every input channel and one channel block's weights. Past this the rows fall out of a
+/// 512 KiB L2 cache between tiles and im2col + gemm, which blocks for the cache, was faster
+/// (SD2-size layers: 128 channels at 320 columns, 640 at 22; docs/measurements.md).
+const WIDE_TILE_BYTES: usize = 256 << 10;
+
+/// Whether [`conv2d`] runs `s` in the wide AVX2 tile: the CPU has AVX2 + FMA, a 3x3 kernel
+/// at stride 1, more than 8 output channels, and a working set within [`WIDE_TILE_BYTES`].
+pub fn has_wide_tile(s: ConvShape) -> bool {
+    let wp = s.width.div_ceil(X_BLOCK) * X_BLOCK + 2;
+    let bytes = (3 * s.cin * wp + s.cin * 9 * WIDE_CO_BLOCK) * std::mem::size_of::<f32>();
+    #[cfg(target_arch = "x86_64")]
+    if s.stride == 1 && s.kernel == 3 && s.cout > 8 && bytes <= WIDE_TILE_BYTES {
+        return V3::try_new().is_some();
+    }
+    let _ = bytes;
+    false
+}
+
+/// The channels per tile for a convolution of shape `s`.
+fn tile_channels(s: ConvShape) -> usize {
+    if has_wide_tile(s) {
+        WIDE_CO_BLOCK
+    } else {
+        CO_BLOCK
+    }
+}
+
+/// [`conv_tile_with`] for [`WIDE_CO_BLOCK`] channels in AVX2 registers, stride 1, a 3x3
+/// kernel. The taps of one input row are unrolled (a loop of three kept the accumulators in
+/// memory between rows).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn conv_tile_wide(
+    simd: V3,
+    p: &ConvPlan,
+    b: usize,
+    cb: usize,
+    rb: usize,
+    lanes: &mut [&mut [f32]],
+) {
+    const CO: usize = WIDE_CO_BLOCK;
+    const K: usize = 3;
+    let (s, xp, wb, bias) = (p.s, p.xp, p.wb, p.bias);
+    let (ho, wo, hp, wp) = (p.ho, p.wo, p.hp, p.wp);
+    let (y0, y1) = (rb * ROW_BLOCK, ((rb + 1) * ROW_BLOCK).min(ho));
+    let w_blk = &wb[cb * s.cin * K * K * CO..(cb + 1) * s.cin * K * K * CO];
+    let mut init = [0f32; CO];
+    for (lane, v) in init.iter_mut().enumerate() {
+        let co = cb * CO + lane;
+        if co < s.cout {
+            *v = bias.map_or(0.0, |bv| bv[co]);
+        }
+    }
+    let x_b = &xp[b * s.cin * hp * wp..(b + 1) * s.cin * hp * wp];
+    for oy in y0..y1 {
+        for x0 in (0..wo).step_by(X_BLOCK) {
+            let mut acc = [[simd.splat_f32x8(0.0); 2]; CO];
+            for (a, &v) in acc.iter_mut().zip(&init) {
+                *a = [simd.splat_f32x8(v); 2];
+            }
+            // One input row (ci, ky) and its K taps' weights at a time.
+            let rows =
+                (0..s.cin).flat_map(|ci| (0..K).map(move |ky| (ci * hp + oy + ky) * wp + x0));
+            for (at, w) in rows.zip(w_blk.chunks_exact(K * CO)) {
+                let row: &[f32; K - 1 + X_BLOCK] = x_b[at..at + K - 1 + X_BLOCK]
+                    .try_into()
+                    .unwrap_or(&[0.0; K - 1 + X_BLOCK]);
+                let w: &[f32; K * CO] = w.try_into().unwrap_or(&[0.0; K * CO]);
+                for kx in 0..K {
+                    let (xs, _) = row[kx..kx + X_BLOCK].as_chunks::<8>();
+                    let (x_lo, x_hi): (f32x8, f32x8) = (pulp::cast(xs[0]), pulp::cast(xs[1]));
+                    for (a, &wv) in acc.iter_mut().zip(&w[kx * CO..(kx + 1) * CO]) {
+                        let wv = simd.splat_f32x8(wv);
+                        a[0] = simd.mul_add_f32x8(wv, x_lo, a[0]);
+                        a[1] = simd.mul_add_f32x8(wv, x_hi, a[1]);
+                    }
+                }
+            }
+            let n = X_BLOCK.min(wo - x0);
+            let at = (oy - y0) * wo + x0;
+            for (dst, a) in lanes.iter_mut().zip(&acc) {
+                let mut tile = [0f32; X_BLOCK];
+                let (halves, _) = tile.as_chunks_mut::<8>();
+                halves[0] = pulp::cast(a[0]);
+                halves[1] = pulp::cast(a[1]);
+                dst[at..at + n].copy_from_slice(&tile[..n]);
             }
         }
     }

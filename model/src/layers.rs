@@ -60,10 +60,24 @@ impl Conv2d {
             .all(|t| matches!(t.device(), Device::Cpu) && t.dtype() == DType::F32);
         let training = x.track_op() || self.weight.track_op();
         // In inference the direct kernel wins on long rows with few input channels
-        // (full-resolution VAE layers) and im2col + gemm elsewhere; candle's convolution
+        // (full-resolution VAE layers), with few output channels (a gemm of 4 rows is
+        // mostly packing) and, where its wide AVX2 tile runs, on every layer whose rows
+        // stay in the cache; im2col + gemm elsewhere. candle's convolution
         // backward (conv_transpose + a vec_dot convolution) is slower than the direct
         // gradients at every size up to 32 input channels (docs/measurements.md).
         let taps = cin * kh * kw;
+        let wide = || {
+            kernels::has_wide_tile(ConvShape {
+                batch: 1,
+                cin,
+                cout,
+                height: h,
+                width: w,
+                kernel: kh,
+                stride: c.stride,
+                padding: c.padding,
+            })
+        };
         let direct = cpu_f32
             && kh == kw
             && xc == cin
@@ -74,7 +88,7 @@ impl Conv2d {
             && if training {
                 taps <= 32 * 9
             } else {
-                w >= 96 && taps <= 16 * 9
+                (w >= 96 && taps <= 16 * 9) || (cout <= 8 && taps <= 32 * 9) || wide()
             };
         if direct {
             // The bias is part of the op: a broadcast add's backward is a strided reduction,
@@ -717,17 +731,48 @@ mod tests {
         assert_conv_matches_candle(3, 6, &[(3, 1, 1, 11, 100), (3, 2, 1, 9, 101)]);
     }
 
-    /// Wide inputs (more taps than the direct kernel takes) go through im2col + gemm: the
-    /// bias folded into the gemm, and (96 x 96 x 9 weights) added after it.
+    /// More than 8 output channels at stride 1: the wide AVX2 tile where the CPU has it
+    /// (13 channels are two full blocks and one of a single channel), rows shorter than,
+    /// equal to and longer than a tile, with and without padding.
+    #[test]
+    fn wide_direct_convolution_matches_candle() {
+        let shape = |h, w, padding| ConvShape {
+            batch: 2,
+            cin: 20,
+            cout: 13,
+            height: h,
+            width: w,
+            kernel: 3,
+            stride: 1,
+            padding,
+        };
+        let cases = [
+            (3, 1, 1, 7, 37),
+            (3, 1, 0, 6, 16),
+            (3, 1, 1, 1, 1),
+            (3, 1, 1, 9, 5),
+        ];
+        if kernels::has_wide_tile(shape(7, 37, 1)) {
+            assert!(cases
+                .iter()
+                .all(|&(_, _, p, h, w)| kernels::has_wide_tile(shape(h, w, p))));
+        }
+        assert_conv_matches_candle(20, 13, &cases);
+    }
+
+    /// im2col + gemm (the route of wide layers whose rows leave the cache, and of strided
+    /// ones): the bias folded into the gemm, and (96 x 96 x 9 weights) added after it.
     #[test]
     fn im2col_convolution_matches_candle() {
-        assert_conv_matches_candle(
+        let im2col = |c: &Conv2d, x: &Tensor| c.forward_im2col(x).unwrap();
+        assert_conv_runs_like_candle(
             20,
             6,
             &[(3, 1, 1, 10, 8), (3, 2, 1, 8, 10), (3, 2, 0, 9, 7)],
+            &im2col,
         );
         const { assert!(96 * 96 * 9 > FOLD_BIAS_MAX_WEIGHTS) };
-        assert_conv_matches_candle(96, 96, &[(3, 1, 1, 6, 5), (3, 2, 1, 7, 6)]);
+        assert_conv_runs_like_candle(96, 96, &[(3, 1, 1, 6, 5), (3, 2, 1, 7, 6)], &im2col);
     }
 
     /// Narrow 1x1 convolutions (the UNet's shortcuts) are one gemm per sample; a strided or
