@@ -13,6 +13,8 @@ use multiversion::multiversion;
 use pulp::{f32x8, x86::V3};
 use rayon::prelude::*;
 
+#[cfg(target_arch = "x86_64")]
+use crate::kernels::exp_f32x8;
 use crate::kernels::{exp, sum8};
 
 /// Query rows that share each loaded key and value (a register tile): 6 rows x 16 keys are
@@ -101,16 +103,12 @@ fn query_rows(head: &Head, q: &[f32], o: &mut [f32], scale: f32) {
             block_scores(head, &qs[..rows * dim], j0, kb, &mut scores);
             for r in 0..rows {
                 let s = &mut scores[r * KEYS..r * KEYS + kb];
-                let block_max = s.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-                let new_max = max[r].max(block_max);
+                let (new_max, block_sum) = softmax_terms(s, max[r]);
                 // The first block: exp(-inf) is 0 here (clamped to e^-87), and so are the
                 // sum and the values so far.
                 let carry = exp(max[r] - new_max);
                 max[r] = new_max;
-                for x in s.iter_mut() {
-                    *x = exp(*x - new_max);
-                }
-                sum[r] = sum[r] * carry + sum8(s);
+                sum[r] = sum[r] * carry + block_sum;
                 for x in &mut o[r * dim..(r + 1) * dim] {
                     *x *= carry;
                 }
@@ -144,6 +142,44 @@ fn query_rows(head: &Head, q: &[f32], o: &mut [f32], scale: f32) {
             }
         }
     }
+}
+
+/// One row of a block's scores replaced by exp(score - new maximum), where the new maximum
+/// is that of the row so far (`max`) and of these scores; returns it and the sum of the
+/// exponentials. In AVX2 registers where the CPU has them and the block is whole vectors.
+fn softmax_terms(s: &mut [f32], max: f32) -> (f32, f32) {
+    #[cfg(target_arch = "x86_64")]
+    if s.len().is_multiple_of(8) {
+        if let Some(simd) = V3::try_new() {
+            return simd.vectorize(|| softmax_terms_v3(simd, s, max));
+        }
+    }
+    let new_max = s.iter().fold(max, |a, &b| a.max(b));
+    for x in s.iter_mut() {
+        *x = exp(*x - new_max);
+    }
+    (new_max, sum8(s))
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn softmax_terms_v3(simd: V3, s: &mut [f32], max: f32) -> (f32, f32) {
+    let (lanes, _) = s.as_chunks_mut::<8>();
+    let mut m = simd.splat_f32x8(max);
+    for x in lanes.iter() {
+        m = simd.max_f32x8(m, pulp::cast(*x));
+    }
+    let m: [f32; 8] = pulp::cast(m);
+    let new_max = m.iter().fold(max, |a, &b| a.max(b));
+    let shift = simd.splat_f32x8(new_max);
+    let mut total = [simd.splat_f32x8(0.0); 2];
+    for (i, x) in lanes.iter_mut().enumerate() {
+        let e = exp_f32x8(simd, simd.sub_f32x8(pulp::cast(*x), shift));
+        total[i % 2] = simd.add_f32x8(total[i % 2], e);
+        *x = pulp::cast(e);
+    }
+    let total: [f32; 8] = pulp::cast(simd.add_f32x8(total[0], total[1]));
+    (new_max, total.iter().sum())
 }
 
 /// Keys per register tile of `block_scores_tiled`: two 8-lane vectors per query row.

@@ -453,6 +453,28 @@ pub fn exp(x: f32) -> f32 {
     p * scale
 }
 
+/// [`exp`] of eight lanes in AVX2 registers, the polynomial in fused multiply-adds (the
+/// scalar function's separate products and sums, twice the instructions, were the bulk of
+/// the attention kernel's softmax). Within a few ulp of [`exp`].
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub(crate) fn exp_f32x8(simd: V3, x: f32x8) -> f32x8 {
+    const ROUND: f32 = 12_582_912.0;
+    let c = |v: f32| simd.splat_f32x8(v);
+    let x = simd.min_f32x8(simd.max_f32x8(x, c(-87.0)), c(88.0));
+    let shifted = simd.mul_add_f32x8(x, c(std::f32::consts::LOG2_E), c(ROUND));
+    let n = simd.sub_f32x8(shifted, c(ROUND));
+    let r = simd.mul_add_f32x8(n, c(-0.693_145_75), x);
+    let r = simd.mul_add_f32x8(n, c(-1.428_606_8e-6), r);
+    let mut p = c(1.0 / 720.0);
+    for coefficient in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        p = simd.mul_add_f32x8(p, r, c(coefficient));
+    }
+    let n_int = simd.wrapping_sub_u32x8(pulp::cast(shifted), simd.splat_u32x8(ROUND.to_bits()));
+    let scale = simd.shl_const_u32x8::<23>(simd.wrapping_add_u32x8(n_int, simd.splat_u32x8(127)));
+    simd.mul_f32x8(p, pulp::cast(scale))
+}
+
 /// Softmax of `scale * row` over every row of `row_len` values of `x`: one pass for the
 /// maximum, one for the exponentials and their sum, one to normalise, per parallel task.
 /// candle's softmax calls libm's expf per element, and the attention scale is a separate op
@@ -800,5 +822,32 @@ mod tests {
         assert!(exp(-200.0) > 0.0 && exp(-200.0) < 1e-37);
         assert!(exp(f32::NAN).is_nan());
         assert!(exp(200.0).is_finite());
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn vector_exp_is_within_a_few_ulp_of_libm() {
+        let Some(simd) = V3::try_new() else {
+            return;
+        };
+        let mut worst = 0f32;
+        // Up to 88, where both versions clamp.
+        for i in (-870_000..=879_992).step_by(8) {
+            let x: [f32; 8] = std::array::from_fn(|l| (i + l as i32) as f32 * 1e-4);
+            let ours: [f32; 8] = pulp::cast(simd.vectorize(|| exp_f32x8(simd, pulp::cast(x))));
+            for (o, x) in ours.iter().zip(x) {
+                worst = worst.max(((o - x.exp()) / x.exp()).abs());
+            }
+        }
+        assert!(worst < 4e-7, "worst relative error {worst}");
+        let edges: [f32; 8] = pulp::cast(simd.vectorize(|| {
+            exp_f32x8(
+                simd,
+                pulp::cast([-200f32, 200.0, 0.0, -87.0, 88.0, 1.0, -1.0, 0.5]),
+            )
+        }));
+        assert!(edges[0] > 0.0 && edges[0] < 1e-37);
+        assert!(edges[1].is_finite() && edges[4].is_finite());
+        assert_eq!(edges[2], 1.0);
     }
 }
