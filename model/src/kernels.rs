@@ -61,6 +61,21 @@ fn zero_padded(x: &[f32], s: ConvShape, wp: usize) -> Vec<f32> {
     xp
 }
 
+/// Rewrites every row of `wp` values of `xp` as its even columns followed by its odd ones,
+/// so that a stride-2 tile loads each tap's inputs as one contiguous run.
+fn split_phases(xp: &mut [f32], wp: usize) {
+    let half = wp.div_ceil(2);
+    xp.par_chunks_mut(wp * 64).for_each(|rows| {
+        let mut tmp = vec![0f32; wp];
+        for row in rows.chunks_exact_mut(wp) {
+            for (i, &v) in row.iter().enumerate() {
+                tmp[(i % 2) * half + i / 2] = v;
+            }
+            row.copy_from_slice(&tmp);
+        }
+    });
+}
+
 /// Direct convolution. `x` is [B, Cin, H, W], `weight` [Cout, Cin, k, k], output
 /// [B, Cout, Ho, Wo].
 ///
@@ -75,8 +90,13 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
     // Wide enough that a full tile past the last column still reads inside the buffer.
     let wo_tiles = wo.div_ceil(X_BLOCK) * X_BLOCK;
     let wp = (s.width + 2 * s.padding).max((wo_tiles - 1) * st + k);
-    let xp = zero_padded(x, s, wp);
     let co_block = tile_channels(s);
+    let mut xp = zero_padded(x, s, wp);
+    // The wide tile at stride 2 reads each padded row as its even columns, then its odd ones.
+    let phase_offset = wp.div_ceil(2);
+    if co_block == WIDE_CO_BLOCK && st == 2 {
+        split_phases(&mut xp, wp);
+    }
     // Weights as [co_block][ci][ky][kx][co_block], zero for channels past Cout.
     let blocks = s.cout.div_ceil(co_block);
     let kk = k * k;
@@ -114,6 +134,7 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
     let plan = ConvPlan {
         s,
         co_block,
+        phase_offset,
         xp: &xp,
         wb: &wb,
         bias,
@@ -133,6 +154,8 @@ struct ConvPlan<'a> {
     s: ConvShape,
     /// Output channels per tile: [`CO_BLOCK`], or [`WIDE_CO_BLOCK`] for the AVX2 tile.
     co_block: usize,
+    /// Where a padded row's odd columns start, when the wide tile runs at stride 2.
+    phase_offset: usize,
     /// The zero-padded input.
     xp: &'a [f32],
     /// The weights as `[co_block][ci][ky][kx][CO_BLOCK]`.
@@ -153,7 +176,11 @@ fn conv_tile<'a>(p: &ConvPlan<'a>, b: usize, cb: usize, rb: usize, lanes: &mut [
     #[cfg(target_arch = "x86_64")]
     if p.co_block == WIDE_CO_BLOCK {
         if let Some(simd) = V3::try_new() {
-            return simd.vectorize(|| conv_tile_wide(simd, p, b, cb, rb, lanes));
+            return if p.s.stride == 1 {
+                simd.vectorize(|| conv_tile_wide::<1>(simd, p, b, cb, rb, lanes))
+            } else {
+                simd.vectorize(|| conv_tile_wide::<2>(simd, p, b, cb, rb, lanes))
+            };
         }
     }
     if selected_target!().supports_feature_str("fma") {
@@ -235,12 +262,12 @@ const WIDE_CO_BLOCK: usize = 6;
 const WIDE_TILE_BYTES: usize = 256 << 10;
 
 /// Whether [`conv2d`] runs `s` in the wide AVX2 tile: the CPU has AVX2 + FMA, a 3x3 kernel
-/// at stride 1, more than 8 output channels, and a working set within [`WIDE_TILE_BYTES`].
+/// at stride 1 or 2, more than 8 output channels, and a working set within [`WIDE_TILE_BYTES`].
 pub fn has_wide_tile(s: ConvShape) -> bool {
     let wp = s.width.div_ceil(X_BLOCK) * X_BLOCK + 2;
     let bytes = (3 * s.cin * wp + s.cin * 9 * WIDE_CO_BLOCK) * std::mem::size_of::<f32>();
     #[cfg(target_arch = "x86_64")]
-    if s.stride == 1 && s.kernel == 3 && s.cout > 8 && bytes <= WIDE_TILE_BYTES {
+    if s.stride <= 2 && s.kernel == 3 && s.cout > 8 && bytes <= WIDE_TILE_BYTES {
         return V3::try_new().is_some();
     }
     let _ = bytes;
@@ -256,12 +283,12 @@ fn tile_channels(s: ConvShape) -> usize {
     }
 }
 
-/// [`conv_tile_with`] for [`WIDE_CO_BLOCK`] channels in AVX2 registers, stride 1, a 3x3
-/// kernel. The taps of one input row are unrolled (a loop of three kept the accumulators in
+/// [`conv_tile_with`] for [`WIDE_CO_BLOCK`] channels in AVX2 registers, a 3x3 kernel at
+/// stride 1 or 2. The taps of one input row are unrolled (a loop of three kept the accumulators in
 /// memory between rows).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-fn conv_tile_wide(
+fn conv_tile_wide<const STRIDE: usize>(
     simd: V3,
     p: &ConvPlan,
     b: usize,
@@ -291,14 +318,30 @@ fn conv_tile_wide(
             }
             // One input row (ci, ky) and its K taps' weights at a time.
             let rows =
-                (0..s.cin).flat_map(|ci| (0..K).map(move |ky| (ci * hp + oy + ky) * wp + x0));
+                (0..s.cin).flat_map(|ci| (0..K).map(move |ky| (ci * hp + oy * STRIDE + ky) * wp));
             for (at, w) in rows.zip(w_blk.chunks_exact(K * CO)) {
-                let row: &[f32; K - 1 + X_BLOCK] = x_b[at..at + K - 1 + X_BLOCK]
+                // At stride 1 the taps read the row at x0, x0 + 1, x0 + 2; at stride 2 the
+                // row holds its even columns, then its odd ones ([`split_phases`]): the
+                // taps read the even half at x0 and x0 + 1, the odd half at x0.
+                let (first, second) = if STRIDE == 1 {
+                    (at + x0, at + x0)
+                } else {
+                    (at + x0, at + p.phase_offset + x0)
+                };
+                let main: &[f32; K - 1 + X_BLOCK] = x_b[first..first + K - 1 + X_BLOCK]
                     .try_into()
                     .unwrap_or(&[0.0; K - 1 + X_BLOCK]);
+                let odd: &[f32; X_BLOCK] = x_b[second..second + X_BLOCK]
+                    .try_into()
+                    .unwrap_or(&[0.0; X_BLOCK]);
                 let w: &[f32; K * CO] = w.try_into().unwrap_or(&[0.0; K * CO]);
                 for kx in 0..K {
-                    let (xs, _) = row[kx..kx + X_BLOCK].as_chunks::<8>();
+                    let piece = match (STRIDE, kx) {
+                        (1, _) => &main[kx..kx + X_BLOCK],
+                        (_, 1) => &odd[..],
+                        _ => &main[kx / 2..kx / 2 + X_BLOCK],
+                    };
+                    let (xs, _) = piece.as_chunks::<8>();
                     let (x_lo, x_hi): (f32x8, f32x8) = (pulp::cast(xs[0]), pulp::cast(xs[1]));
                     for (a, &wv) in acc.iter_mut().zip(&w[kx * CO..(kx + 1) * CO]) {
                         let wv = simd.splat_f32x8(wv);

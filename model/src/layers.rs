@@ -731,19 +731,19 @@ mod tests {
         assert_conv_matches_candle(3, 6, &[(3, 1, 1, 11, 100), (3, 2, 1, 9, 101)]);
     }
 
-    /// More than 8 output channels at stride 1: the wide AVX2 tile where the CPU has it
-    /// (13 channels are two full blocks and one of a single channel), rows shorter than,
-    /// equal to and longer than a tile, with and without padding.
+    /// More than 8 output channels: the wide AVX2 tile where the CPU has it (13 channels are
+    /// two full blocks and one of a single channel), at strides 1 and 2, rows shorter than,
+    /// equal to and longer than a tile, with and without padding, odd and even widths.
     #[test]
     fn wide_direct_convolution_matches_candle() {
-        let shape = |h, w, padding| ConvShape {
+        let shape = |stride, padding, h, w| ConvShape {
             batch: 2,
             cin: 20,
             cout: 13,
             height: h,
             width: w,
             kernel: 3,
-            stride: 1,
+            stride,
             padding,
         };
         let cases = [
@@ -751,11 +751,15 @@ mod tests {
             (3, 1, 0, 6, 16),
             (3, 1, 1, 1, 1),
             (3, 1, 1, 9, 5),
+            (3, 2, 1, 9, 37),
+            (3, 2, 0, 10, 40),
+            (3, 2, 1, 1, 1),
+            (3, 2, 0, 7, 33),
         ];
-        if kernels::has_wide_tile(shape(7, 37, 1)) {
+        if kernels::has_wide_tile(shape(1, 1, 7, 37)) {
             assert!(cases
                 .iter()
-                .all(|&(_, _, p, h, w)| kernels::has_wide_tile(shape(h, w, p))));
+                .all(|&(_, st, p, h, w)| kernels::has_wide_tile(shape(st, p, h, w))));
         }
         assert_conv_matches_candle(20, 13, &cases);
     }
