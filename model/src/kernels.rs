@@ -87,14 +87,15 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
     let (ho, wo) = s.out_size();
     let (k, st) = (s.kernel, s.stride);
     let hp = s.height + 2 * s.padding;
+    let tile = simd_tile(s);
+    let (co_block, x_block) = tile.map_or((CO_BLOCK, X_BLOCK), |t| (t.channels, t.columns()));
     // Wide enough that a full tile past the last column still reads inside the buffer.
-    let wo_tiles = wo.div_ceil(X_BLOCK) * X_BLOCK;
+    let wo_tiles = wo.div_ceil(x_block) * x_block;
     let wp = (s.width + 2 * s.padding).max((wo_tiles - 1) * st + k);
-    let co_block = tile_channels(s);
     let mut xp = zero_padded(x, s, wp);
-    // The wide tile at stride 2 reads each padded row as its even columns, then its odd ones.
+    // The AVX2 tiles at stride 2 read each padded row as its even columns, then its odd ones.
     let phase_offset = wp.div_ceil(2);
-    if co_block == WIDE_CO_BLOCK && st == 2 {
+    if tile.is_some() && st == 2 {
         split_phases(&mut xp, wp);
     }
     // Weights as [co_block][ci][ky][kx][co_block], zero for channels past Cout.
@@ -133,7 +134,7 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
     }
     let plan = ConvPlan {
         s,
-        co_block,
+        tile,
         phase_offset,
         xp: &xp,
         wb: &wb,
@@ -152,13 +153,14 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
 /// What every output tile of one convolution reads.
 struct ConvPlan<'a> {
     s: ConvShape,
-    /// Output channels per tile: [`CO_BLOCK`], or [`WIDE_CO_BLOCK`] for the AVX2 tile.
-    co_block: usize,
-    /// Where a padded row's odd columns start, when the wide tile runs at stride 2.
+    /// The AVX2 tile, if one runs this convolution; else the portable [`CO_BLOCK`] x
+    /// [`X_BLOCK`] one.
+    tile: Option<SimdTile>,
+    /// Where a padded row's odd columns start, when an AVX2 tile runs at stride 2.
     phase_offset: usize,
     /// The zero-padded input.
     xp: &'a [f32],
-    /// The weights as `[co_block][ci][ky][kx][CO_BLOCK]`.
+    /// The weights as `[co_block][ci][ky][kx][co_block]`, `co_block` the tile's channels.
     wb: &'a [f32],
     bias: Option<&'a [f32]>,
     ho: usize,
@@ -174,14 +176,13 @@ struct ConvPlan<'a> {
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl+fma", "x86_64+avx2+fma"))]
 fn conv_tile<'a>(p: &ConvPlan<'a>, b: usize, cb: usize, rb: usize, lanes: &mut [&mut [f32]]) {
     #[cfg(target_arch = "x86_64")]
-    if p.co_block == WIDE_CO_BLOCK {
-        if let Some(simd) = V3::try_new() {
-            return if p.s.stride == 1 {
-                simd.vectorize(|| conv_tile_wide::<1>(simd, p, b, cb, rb, lanes))
-            } else {
-                simd.vectorize(|| conv_tile_wide::<2>(simd, p, b, cb, rb, lanes))
-            };
-        }
+    if let (Some(tile), Some(simd)) = (p.tile, V3::try_new()) {
+        let wide = tile == WIDE_TILE;
+        return match (wide, p.s.stride) {
+            (true, 1) => simd.vectorize(|| conv_tile_v3::<6, 2, 1>(simd, p, b, cb, rb, lanes)),
+            (true, _) => simd.vectorize(|| conv_tile_v3::<6, 2, 2>(simd, p, b, cb, rb, lanes)),
+            (false, _) => simd.vectorize(|| conv_tile_v3::<4, 3, 1>(simd, p, b, cb, rb, lanes)),
+        };
     }
     if selected_target!().supports_feature_str("fma") {
         conv_tile_with::<true>(p, b, cb, rb, lanes)
@@ -204,7 +205,7 @@ fn conv_tile_with<const FUSED: bool>(
     let kk = k * k;
     let (y0, y1) = (rb * ROW_BLOCK, ((rb + 1) * ROW_BLOCK).min(ho));
     let w_blk = &wb[cb * s.cin * kk * CO_BLOCK..(cb + 1) * s.cin * kk * CO_BLOCK];
-    debug_assert_eq!(p.co_block, CO_BLOCK);
+    debug_assert!(p.tile.is_none());
     let mut init = [0f32; CO_BLOCK];
     for (lane, v) in init.iter_mut().enumerate() {
         let co = cb * CO_BLOCK + lane;
@@ -250,10 +251,32 @@ fn conv_tile_with<const FUSED: bool>(
     }
 }
 
-/// Output channels of the AVX2 tile for layers with many input channels: 6 channels x 16
-/// columns are 12 accumulator registers, and each tap loads 2 input vectors and 6 weights
+/// A register tile of the AVX2 kernel: `channels` output channels x `vectors` 8-lane
+/// vectors of output columns, 12 accumulators either way (AVX2 has 16 registers).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct SimdTile {
+    channels: usize,
+    vectors: usize,
+}
+
+impl SimdTile {
+    fn columns(self) -> usize {
+        8 * self.vectors
+    }
+}
+
+/// Layers with more than 8 output channels: each tap loads 2 input vectors and 6 weights
 /// for 12 multiply-adds (the portable 4 x 16 tile does 8 for 6 loads).
-const WIDE_CO_BLOCK: usize = 6;
+const WIDE_TILE: SimdTile = SimdTile {
+    channels: 6,
+    vectors: 2,
+};
+/// Layers with at most 8 (the autoencoder's 3 to 8 at full resolution): 4 channels x 24
+/// columns, 3 input vectors and 4 weights per 12 multiply-adds.
+const NARROW_TILE: SimdTile = SimdTile {
+    channels: 4,
+    vectors: 3,
+};
 
 /// Bytes that one output row of the wide tile reads, at most: three padded input rows of
 /// every input channel and one channel block's weights. Past this the rows fall out of a
@@ -261,34 +284,38 @@ const WIDE_CO_BLOCK: usize = 6;
 /// (SD2-size layers: 128 channels at 320 columns, 640 at 22; docs/measurements.md).
 const WIDE_TILE_BYTES: usize = 256 << 10;
 
-/// Whether [`conv2d`] runs `s` in the wide AVX2 tile: the CPU has AVX2 + FMA, a 3x3 kernel
-/// at stride 1 or 2, more than 8 output channels, and a working set within [`WIDE_TILE_BYTES`].
-pub fn has_wide_tile(s: ConvShape) -> bool {
-    let wp = s.width.div_ceil(X_BLOCK) * X_BLOCK + 2;
-    let bytes = (3 * s.cin * wp + s.cin * 9 * WIDE_CO_BLOCK) * std::mem::size_of::<f32>();
+/// The AVX2 tile [`conv2d`] runs `s` in, if any: the CPU has AVX2 + FMA and a 3x3 kernel;
+/// the narrow tile up to 8 output channels at stride 1, the wide one above at stride 1 or 2
+/// with a working set within [`WIDE_TILE_BYTES`].
+fn simd_tile(s: ConvShape) -> Option<SimdTile> {
+    let wp = s.width.div_ceil(8) * 8 + 2;
+    let bytes = (3 * s.cin * wp + s.cin * 9 * WIDE_TILE.channels) * std::mem::size_of::<f32>();
     #[cfg(target_arch = "x86_64")]
-    if s.stride <= 2 && s.kernel == 3 && s.cout > 8 && bytes <= WIDE_TILE_BYTES {
-        return V3::try_new().is_some();
+    if s.stride <= 2 && s.kernel == 3 && V3::try_new().is_some() {
+        // At stride 2 the rows' split into phases cost the narrow tile what it saved.
+        if s.cout <= 8 {
+            return (s.stride == 1).then_some(NARROW_TILE);
+        }
+        if bytes <= WIDE_TILE_BYTES {
+            return Some(WIDE_TILE);
+        }
     }
     let _ = bytes;
-    false
+    None
 }
 
-/// The channels per tile for a convolution of shape `s`.
-fn tile_channels(s: ConvShape) -> usize {
-    if has_wide_tile(s) {
-        WIDE_CO_BLOCK
-    } else {
-        CO_BLOCK
-    }
+/// Whether [`conv2d`] runs `s` in the wide AVX2 tile ([`simd_tile`]), which makes the direct
+/// kernel faster than im2col + gemm for layers of many channels.
+pub fn has_wide_tile(s: ConvShape) -> bool {
+    simd_tile(s) == Some(WIDE_TILE)
 }
 
-/// [`conv_tile_with`] for [`WIDE_CO_BLOCK`] channels in AVX2 registers, a 3x3 kernel at
-/// stride 1 or 2. The taps of one input row are unrolled (a loop of three kept the accumulators in
-/// memory between rows).
+/// [`conv_tile_with`] in AVX2 registers: `CO` channels x `XV` vectors of columns, a 3x3
+/// kernel at stride `STRIDE` (1 or 2). The taps of one input row are unrolled (a loop of
+/// three kept the accumulators in memory between rows).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-fn conv_tile_wide<const STRIDE: usize>(
+fn conv_tile_v3<const CO: usize, const XV: usize, const STRIDE: usize>(
     simd: V3,
     p: &ConvPlan,
     b: usize,
@@ -296,8 +323,8 @@ fn conv_tile_wide<const STRIDE: usize>(
     rb: usize,
     lanes: &mut [&mut [f32]],
 ) {
-    const CO: usize = WIDE_CO_BLOCK;
     const K: usize = 3;
+    let xb = 8 * XV;
     let (s, xp, wb, bias) = (p.s, p.xp, p.wb, p.bias);
     let (ho, wo, hp, wp) = (p.ho, p.wo, p.hp, p.wp);
     let (y0, y1) = (rb * ROW_BLOCK, ((rb + 1) * ROW_BLOCK).min(ho));
@@ -311,10 +338,10 @@ fn conv_tile_wide<const STRIDE: usize>(
     }
     let x_b = &xp[b * s.cin * hp * wp..(b + 1) * s.cin * hp * wp];
     for oy in y0..y1 {
-        for x0 in (0..wo).step_by(X_BLOCK) {
-            let mut acc = [[simd.splat_f32x8(0.0); 2]; CO];
+        for x0 in (0..wo).step_by(xb) {
+            let mut acc = [[simd.splat_f32x8(0.0); XV]; CO];
             for (a, &v) in acc.iter_mut().zip(&init) {
-                *a = [simd.splat_f32x8(v); 2];
+                *a = [simd.splat_f32x8(v); XV];
             }
             // One input row (ci, ky) and its K taps' weights at a time.
             let rows =
@@ -323,41 +350,36 @@ fn conv_tile_wide<const STRIDE: usize>(
                 // At stride 1 the taps read the row at x0, x0 + 1, x0 + 2; at stride 2 the
                 // row holds its even columns, then its odd ones ([`split_phases`]): the
                 // taps read the even half at x0 and x0 + 1, the odd half at x0.
-                let (first, second) = if STRIDE == 1 {
-                    (at + x0, at + x0)
+                let main = &x_b[at + x0..at + x0 + K - 1 + xb];
+                let odd = if STRIDE == 1 {
+                    main
                 } else {
-                    (at + x0, at + p.phase_offset + x0)
+                    &x_b[at + p.phase_offset + x0..at + p.phase_offset + x0 + xb]
                 };
-                let main: &[f32; K - 1 + X_BLOCK] = x_b[first..first + K - 1 + X_BLOCK]
-                    .try_into()
-                    .unwrap_or(&[0.0; K - 1 + X_BLOCK]);
-                let odd: &[f32; X_BLOCK] = x_b[second..second + X_BLOCK]
-                    .try_into()
-                    .unwrap_or(&[0.0; X_BLOCK]);
-                let w: &[f32; K * CO] = w.try_into().unwrap_or(&[0.0; K * CO]);
                 for kx in 0..K {
                     let piece = match (STRIDE, kx) {
-                        (1, _) => &main[kx..kx + X_BLOCK],
-                        (_, 1) => &odd[..],
-                        _ => &main[kx / 2..kx / 2 + X_BLOCK],
+                        (1, _) => &main[kx..kx + xb],
+                        (_, 1) => &odd[..xb],
+                        _ => &main[kx / 2..kx / 2 + xb],
                     };
                     let (xs, _) = piece.as_chunks::<8>();
-                    let (x_lo, x_hi): (f32x8, f32x8) = (pulp::cast(xs[0]), pulp::cast(xs[1]));
+                    let xv: [f32x8; XV] = std::array::from_fn(|v| pulp::cast(xs[v]));
                     for (a, &wv) in acc.iter_mut().zip(&w[kx * CO..(kx + 1) * CO]) {
                         let wv = simd.splat_f32x8(wv);
-                        a[0] = simd.mul_add_f32x8(wv, x_lo, a[0]);
-                        a[1] = simd.mul_add_f32x8(wv, x_hi, a[1]);
+                        for (a, &x) in a.iter_mut().zip(&xv) {
+                            *a = simd.mul_add_f32x8(wv, x, *a);
+                        }
                     }
                 }
             }
-            let n = X_BLOCK.min(wo - x0);
+            let n = xb.min(wo - x0);
             let at = (oy - y0) * wo + x0;
             for (dst, a) in lanes.iter_mut().zip(&acc) {
-                let mut tile = [0f32; X_BLOCK];
-                let (halves, _) = tile.as_chunks_mut::<8>();
-                halves[0] = pulp::cast(a[0]);
-                halves[1] = pulp::cast(a[1]);
-                dst[at..at + n].copy_from_slice(&tile[..n]);
+                let mut tile = [[0f32; 8]; XV];
+                for (t, &v) in tile.iter_mut().zip(a) {
+                    *t = pulp::cast(v);
+                }
+                dst[at..at + n].copy_from_slice(&tile.as_flattened()[..n]);
             }
         }
     }
