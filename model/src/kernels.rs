@@ -472,12 +472,59 @@ pub fn geglu(h: &[f32], half: usize) -> Vec<f32> {
         .for_each(|(o, x)| {
             for (orow, xrow) in o.chunks_exact_mut(half).zip(x.chunks_exact(2 * half)) {
                 let (hidden, gate) = xrow.split_at(half);
-                for ((y, &a), &g) in orow.iter_mut().zip(hidden).zip(gate) {
+                let done = geglu_simd(orow, hidden, gate);
+                for ((y, &a), &g) in orow[done..]
+                    .iter_mut()
+                    .zip(&hidden[done..])
+                    .zip(&gate[done..])
+                {
                     *y = a * 0.5 * g * (1.0 + erf(g * std::f32::consts::FRAC_1_SQRT_2));
                 }
             }
         });
     out
+}
+
+/// The whole 8-lane vectors of one GEGLU row in AVX2 registers, where the CPU has them;
+/// returns how many values it wrote (the rest are the caller's).
+fn geglu_simd(o: &mut [f32], hidden: &[f32], gate: &[f32]) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(simd) = V3::try_new() {
+        return simd.vectorize(|| {
+            let (o8, _) = o.as_chunks_mut::<8>();
+            let (a8, _) = hidden.as_chunks::<8>();
+            let (g8, _) = gate.as_chunks::<8>();
+            let c = |v: f32| simd.splat_f32x8(v);
+            for ((y, &a), &g) in o8.iter_mut().zip(a8).zip(g8) {
+                let (a, g): (f32x8, f32x8) = (pulp::cast(a), pulp::cast(g));
+                let e = erf_f32x8(simd, simd.mul_f32x8(g, c(std::f32::consts::FRAC_1_SQRT_2)));
+                let gelu = simd.mul_f32x8(simd.mul_f32x8(g, c(0.5)), simd.add_f32x8(c(1.0), e));
+                *y = pulp::cast(simd.mul_f32x8(a, gelu));
+            }
+            o8.len() * 8
+        });
+    }
+    let _ = (o, hidden, gate);
+    0
+}
+
+/// [`erf`] of eight lanes in AVX2 registers.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn erf_f32x8(simd: V3, x: f32x8) -> f32x8 {
+    let c = |v: f32| simd.splat_f32x8(v);
+    let sign: f32x8 = pulp::cast(simd.splat_u32x8(0x8000_0000));
+    let a = simd.and_f32x8(x, pulp::cast(simd.splat_u32x8(0x7fff_ffff)));
+    let t = simd.div_f32x8(c(1.0), simd.mul_add_f32x8(c(0.327_591_1), a, c(1.0)));
+    let mut poly = c(1.061_405_4);
+    for k in [-1.453_152_1, 1.421_413_8, -0.284_496_72, 0.254_829_6] {
+        poly = simd.mul_add_f32x8(poly, t, c(k));
+    }
+    let poly = simd.mul_f32x8(poly, t);
+    let e = exp_f32x8(simd, simd.mul_f32x8(simd.sub_f32x8(c(0.0), a), a));
+    // 1 - poly e >= 0: the sign of x goes straight into the sign bit.
+    let y = simd.sub_f32x8(c(1.0), simd.mul_f32x8(poly, e));
+    simd.or_f32x8(y, simd.and_f32x8(x, sign))
 }
 
 /// erf by Abramowitz & Stegun 7.1.26 (absolute error below 1.5e-7, f32's own resolution

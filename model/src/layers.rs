@@ -649,13 +649,19 @@ mod tests {
     #[test]
     fn fused_geglu_matches_candles_exact_gelu() {
         let dev = Device::Cpu;
-        let h = (Tensor::randn(0f32, 2.0, (3, 5, 2 * 24), &dev).unwrap() * 2.0).unwrap();
-        let fused = geglu(&h).unwrap();
-        let (a, g) = (h.narrow(2, 0, 24).unwrap(), h.narrow(2, 24, 24).unwrap());
-        let reference = (a * g.gelu_erf().unwrap()).unwrap();
-        assert_eq!(fused.dims(), &[3, 5, 24]);
-        let err = max_abs(&fused, &reference);
-        assert!(err < 1e-5, "max abs error {err}");
+        // Whole vectors of 8, and a row with 5 values past them.
+        for half in [24, 21] {
+            let h = (Tensor::randn(0f32, 2.0, (3, 5, 2 * half), &dev).unwrap() * 2.0).unwrap();
+            let fused = geglu(&h).unwrap();
+            let (a, g) = (
+                h.narrow(2, 0, half).unwrap(),
+                h.narrow(2, half, half).unwrap(),
+            );
+            let reference = (a * g.gelu_erf().unwrap()).unwrap();
+            assert_eq!(fused.dims(), &[3, 5, half]);
+            let err = max_abs(&fused, &reference);
+            assert!(err < 1e-5, "half {half}: max abs error {err}");
+        }
     }
 
     fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
