@@ -1,9 +1,10 @@
 //! Convolutional building blocks shared by the UNet and the VAE.
 
-use candle_core::{Module, Tensor};
+use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{linear, Conv2dConfig, Linear, VarBuilder};
 
-use crate::layers::{conv2d, group_norm, Conv2d, GroupNorm};
+use crate::kernels;
+use crate::layers::{conv2d, group_norm, values, Conv2d, GroupNorm};
 
 use crate::error::Result;
 
@@ -124,8 +125,32 @@ impl Upsample2D {
     }
 
     pub fn forward(&self, x: &Tensor, size: Option<(usize, usize)>) -> Result<Tensor> {
-        let (_, _, h, w) = x.dims4()?;
+        let (b, c, h, w) = x.dims4()?;
         let (th, tw) = size.unwrap_or((2 * h, 2 * w));
-        self.conv.forward(&x.upsample_nearest2d(th, tw)?)
+        let cpu_f32 = matches!(x.device(), Device::Cpu) && x.dtype() == DType::F32;
+        let up = if cpu_f32 && !x.track_op() && (th, tw) == (2 * h, 2 * w) {
+            let planes = kernels::upsample_nearest_2x(&values(x)?, b * c, h, w);
+            Tensor::from_vec(planes, (b, c, th, tw), x.device())?
+        } else {
+            x.upsample_nearest2d(th, tw)?
+        };
+        self.conv.forward(&up)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The doubling kernel gives candle's nearest upsampling exactly.
+    #[test]
+    fn nearest_doubling_equals_candles() {
+        let dev = Device::Cpu;
+        for (b, c, h, w) in [(2, 3, 5, 7), (1, 1, 1, 1), (1, 2, 4, 16)] {
+            let x = Tensor::randn(0f32, 1., (b, c, h, w), &dev).unwrap();
+            let ours = kernels::upsample_nearest_2x(&values(&x).unwrap(), b * c, h, w);
+            let want = x.upsample_nearest2d(2 * h, 2 * w).unwrap();
+            assert_eq!(ours, values(&want).unwrap(), "{b}x{c}x{h}x{w}");
+        }
     }
 }

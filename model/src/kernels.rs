@@ -463,6 +463,27 @@ fn fill_columns(out: &mut [f32], xp: &[f32], s: ConvShape, b: usize, rows: std::
     });
 }
 
+/// Nearest-neighbour upsampling by exactly 2 of `planes` planes of `[h, w]` (F.interpolate's
+/// nearest mode at twice the size: output (y, x) reads input (y / 2, x / 2)). Each doubled
+/// row is built once and written twice; candle's version computes a source index per
+/// output value in one thread.
+pub fn upsample_nearest_2x(x: &[f32], planes: usize, h: usize, w: usize) -> Vec<f32> {
+    let mut out = vec![0f32; planes * 4 * h * w];
+    if w == 0 {
+        return out;
+    }
+    out.par_chunks_mut(4 * w)
+        .zip(x.par_chunks(w))
+        .for_each(|(rows, src)| {
+            let (first, second) = rows.split_at_mut(2 * w);
+            for (pair, &v) in first.chunks_exact_mut(2).zip(src) {
+                pair.fill(v);
+            }
+            second.copy_from_slice(first);
+        });
+    out
+}
+
 /// diffusers' GEGLU over rows of `2 * half` values (`half` >= 1, `h.len()` a multiple of
 /// `2 * half`): `row[..half] * gelu(row[half..])`, the exact (erf) GELU.
 pub fn geglu(h: &[f32], half: usize) -> Vec<f32> {
