@@ -71,7 +71,7 @@ fn kernels(c: &mut Criterion) {
     );
     group.sample_size(20);
     group.bench_function("flash_attention/8x1200x2400x16", |b| {
-        b.iter(|| flash_attention(black_box(&q), &k, &v, pairs, (n, m, d), 0.25))
+        b.iter(|| flash_attention(black_box(&q), &k, &v, (pairs, pairs), (n, m, d), 0.25))
     });
     // The softmax of the same scores as one matrix (the training route's size).
     let scores = values(pairs * n * m);

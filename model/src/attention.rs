@@ -14,13 +14,20 @@ use crate::layers::{
 /// Bytes of attention scores one chunk of queries may hold (f32, every sample and head).
 pub const SCORE_CHUNK_BYTES: usize = 64 << 20;
 
-/// softmax(q k^T * scale) v for q [B, H, N, D], k and v [B, H, M, D], taking the queries
-/// `rows` at a time so that the [N x M] scores never exist whole: memory grows linearly with
-/// the tokens, not quadratically. Each query row's softmax is over all keys, so the result is
-/// the one of a single piece.
+/// softmax(q k^T * scale) v for q [B, H, N, D], k and v [Bk, H, M, D], where Bk divides B
+/// and query sample s attends to key sample s % Bk (cross-task attention: both task halves
+/// of the batch read the same joint keys). The queries go `rows` at a time so that the
+/// [N x M] scores never exist whole: memory grows linearly with the tokens, not
+/// quadratically. Each query row's softmax is over all keys, so the result is the one of a
+/// single piece.
 pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, rows: usize) -> Result<Tensor> {
     let (b, h, n, d) = q.dims4()?;
-    let m = k.dim(2)?;
+    let (bk, m) = (k.dim(0)?, k.dim(2)?);
+    if bk == 0 || b % bk != 0 {
+        return Err(crate::ModelError::Invalid(format!(
+            "attention of {b} query samples over {bk} key samples: the keys' count must divide the queries'"
+        )));
+    }
     let untracked = !(q.track_op() || k.track_op() || v.track_op());
     let cpu_f32 = [q, k, v]
         .iter()
@@ -30,13 +37,20 @@ pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, rows: usize) -> Re
             &values(q)?,
             &values(k)?,
             &values(v)?,
-            b * h,
+            (b * h, bk * h),
             (n, m, d),
             scale as f32,
         );
         return Ok(Tensor::from_vec(out, (b, h, n, d), q.device())?);
     }
-    attend_in_query_chunks(q, k, v, scale, rows)
+    let repeat = |t: &Tensor| -> Result<Tensor> {
+        Ok(if bk == b {
+            t.clone()
+        } else {
+            Tensor::cat(&vec![t; b / bk], 0)?
+        })
+    };
+    attend_in_query_chunks(q, &repeat(k)?, &repeat(v)?, scale, rows)
 }
 
 /// The differentiable route of [`attend`]: candle's matmul and softmax, `rows` queries at a
@@ -146,8 +160,9 @@ impl Attention {
                 }
                 let half = b / 2;
                 let joint = Tensor::cat(&[x.narrow(0, 0, half)?, x.narrow(0, half, half)?], 1)?;
-                let (k, v) = (self.to_k.forward(&joint)?, self.to_v.forward(&joint)?);
-                (Tensor::cat(&[&k, &k], 0)?, Tensor::cat(&[&v, &v], 0)?)
+                // One set for both halves: [`attend`] pairs query sample s with key sample
+                // s % half.
+                (self.to_k.forward(&joint)?, self.to_v.forward(&joint)?)
             }
         };
         let (k, v) = (self.split_heads(&k)?, self.split_heads(&v)?);
@@ -347,6 +362,26 @@ mod tests {
         assert!(e < 1e-6, "flash attention: {e}");
         // 64 MiB of scores: 6 sample-heads x 10 000 keys leave 279 query rows per chunk.
         assert_eq!(query_rows_per_chunk(6, 10_000), 279);
+    }
+
+    /// Four query samples over two key samples (a cross-task batch): both routes read key
+    /// sample s % 2, as attention over the keys repeated would.
+    #[test]
+    fn query_samples_share_key_samples() {
+        let dev = candle_core::Device::Cpu;
+        let q = Tensor::randn(0f32, 1.0, (4, 2, 21, 8), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (2, 2, 50, 8), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (2, 2, 50, 8), &dev).unwrap();
+        let repeat = |t: &Tensor| Tensor::cat(&[t, t], 0).unwrap();
+        let want = attend_in_query_chunks(&q, &repeat(&k), &repeat(&v), 0.35, 21).unwrap();
+        let flash = attend(&q, &k, &v, 0.35, 21).unwrap();
+        assert!(max_abs_diff(&flash, &want) < 1e-6);
+        // A recorded gradient takes candle's route.
+        let tracked = candle_core::Var::from_tensor(&k).unwrap();
+        let chunks = attend(&q, tracked.as_tensor(), &v, 0.35, 5).unwrap();
+        assert!(max_abs_diff(&chunks, &want) < 1e-6);
+        let three = Tensor::randn(0f32, 1.0, (3, 2, 50, 8), &dev).unwrap();
+        assert!(attend(&q, &three, &three, 0.35, 21).is_err());
     }
     use candle_core::{DType, Device};
     use std::collections::HashMap;

@@ -38,19 +38,21 @@ struct Head<'a> {
 }
 
 /// softmax(scale q k^T) v for `pairs` (sample, head) pairs: `q` is `[pairs, n, dim]`, `k`
-/// and `v` are `[pairs, m, dim]`, the result is `[pairs, n, dim]`. Each output row is the
+/// and `v` are `[kv_pairs, m, dim]`, and pair `p` attends to the keys and values of pair
+/// `p % kv_pairs` (`kv_pairs` divides `pairs`: the two task halves of a cross-task batch
+/// share one set without a copy). The result is `[pairs, n, dim]`. Each output row is the
 /// one of the plain formula up to rounding (the maximum and sum are accumulated block by
 /// block). `n`, `m` and `dim` must be positive.
 pub fn flash_attention(
     q: &[f32],
     k: &[f32],
     v: &[f32],
-    pairs: usize,
+    (pairs, kv_pairs): (usize, usize),
     (n, m, dim): (usize, usize, usize),
     scale: f32,
 ) -> Vec<f32> {
-    debug_assert!(n > 0 && m > 0 && dim > 0);
-    debug_assert!(q.len() == pairs * n * dim && k.len() == pairs * m * dim);
+    debug_assert!(n > 0 && m > 0 && dim > 0 && kv_pairs > 0 && pairs % kv_pairs == 0);
+    debug_assert!(q.len() == pairs * n * dim && k.len() == kv_pairs * m * dim);
     let mut kt = vec![0f32; k.len()];
     kt.par_chunks_mut(m * dim)
         .zip(k.par_chunks(m * dim))
@@ -66,9 +68,10 @@ pub fn flash_attention(
         .zip(q.par_chunks(n * dim))
         .enumerate()
         .for_each(|(p, (o, q))| {
+            let kv = p % kv_pairs;
             let head = Head {
-                kt: &kt[p * m * dim..(p + 1) * m * dim],
-                v: &v[p * m * dim..(p + 1) * m * dim],
+                kt: &kt[kv * m * dim..(kv + 1) * m * dim],
+                v: &v[kv * m * dim..(kv + 1) * m * dim],
                 keys: m,
                 dim,
             };
@@ -381,7 +384,7 @@ mod tests {
             let q = noise(pairs * n * d, 1, 2.0);
             let k = noise(pairs * m * d, 2, 2.0);
             let v = noise(pairs * m * d, 3, 1.0);
-            let ours = flash_attention(&q, &k, &v, pairs, (n, m, d), 0.35);
+            let ours = flash_attention(&q, &k, &v, (pairs, pairs), (n, m, d), 0.35);
             for p in 0..pairs {
                 let want = reference(
                     &q[p * n * d..(p + 1) * n * d],
@@ -396,6 +399,20 @@ mod tests {
         }
     }
 
+    /// Four query pairs on two key-value pairs: pair p reads set p % 2, as if each set were
+    /// repeated.
+    #[test]
+    fn query_pairs_share_keys_and_values() {
+        let (n, m, d) = (9, 40, 16);
+        let q = noise(4 * n * d, 7, 2.0);
+        let k = noise(2 * m * d, 8, 2.0);
+        let v = noise(2 * m * d, 9, 1.0);
+        let shared = flash_attention(&q, &k, &v, (4, 2), (n, m, d), 0.4);
+        let repeat = |x: &[f32]| [x, x].concat();
+        let repeated = flash_attention(&q, &repeat(&k), &repeat(&v), (4, 4), (n, m, d), 0.4);
+        assert_eq!(shared, repeated);
+    }
+
     #[test]
     fn large_scores_do_not_overflow() {
         // Scores of several hundred: the running maximum keeps every exponential <= 1, in the
@@ -404,7 +421,7 @@ mod tests {
         let q = noise(n * d, 4, 30.0);
         let k = noise(m * d, 5, 30.0);
         let v = noise(m * d, 6, 1.0);
-        let ours = flash_attention(&q, &k, &v, 1, (n, m, d), 1.0);
+        let ours = flash_attention(&q, &k, &v, (1, 1), (n, m, d), 1.0);
         let want = reference(&q, &k, &v, (n, m, d), 1.0);
         assert!(ours.iter().all(|x| x.is_finite()));
         let e = max_abs_diff(&ours, &want);
