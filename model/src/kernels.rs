@@ -178,10 +178,19 @@ fn conv_tile<'a>(p: &ConvPlan<'a>, b: usize, cb: usize, rb: usize, lanes: &mut [
     #[cfg(target_arch = "x86_64")]
     if let (Some(tile), Some(simd)) = (p.tile, V3::try_new()) {
         let wide = tile == WIDE_TILE;
-        return match (wide, p.s.stride) {
-            (true, 1) => simd.vectorize(|| conv_tile_v3::<6, 2, 1>(simd, p, b, cb, rb, lanes)),
-            (true, _) => simd.vectorize(|| conv_tile_v3::<6, 2, 2>(simd, p, b, cb, rb, lanes)),
-            (false, _) => simd.vectorize(|| conv_tile_v3::<4, 3, 1>(simd, p, b, cb, rb, lanes)),
+        return match (wide, p.s.kernel, p.s.stride) {
+            (true, 1, _) => {
+                simd.vectorize(|| conv_tile_v3::<6, 2, 1, 1>(simd, p, b, cb, rb, lanes))
+            }
+            (true, _, 1) => {
+                simd.vectorize(|| conv_tile_v3::<6, 2, 3, 1>(simd, p, b, cb, rb, lanes))
+            }
+            (true, _, _) => {
+                simd.vectorize(|| conv_tile_v3::<6, 2, 3, 2>(simd, p, b, cb, rb, lanes))
+            }
+            (false, _, _) => {
+                simd.vectorize(|| conv_tile_v3::<4, 3, 3, 1>(simd, p, b, cb, rb, lanes))
+            }
         };
     }
     if selected_target!().supports_feature_str("fma") {
@@ -284,19 +293,22 @@ const NARROW_TILE: SimdTile = SimdTile {
 /// (SD2-size layers: 128 channels at 320 columns, 640 at 22; docs/measurements.md).
 const WIDE_TILE_BYTES: usize = 256 << 10;
 
-/// The AVX2 tile [`conv2d`] runs `s` in, if any: the CPU has AVX2 + FMA and a 3x3 kernel;
-/// the narrow tile up to 8 output channels at stride 1, the wide one above at stride 1 or 2
-/// with a working set within [`WIDE_TILE_BYTES`].
+/// The AVX2 tile [`conv2d`] runs `s` in, if any, where the CPU has AVX2 + FMA: the narrow
+/// tile for 3x3 kernels at stride 1 up to 8 output channels; the wide one above, for 3x3
+/// kernels at stride 1 or 2 and unpadded 1x1 ones, with a working set within
+/// [`WIDE_TILE_BYTES`].
 fn simd_tile(s: ConvShape) -> Option<SimdTile> {
     let wp = s.width.div_ceil(8) * 8 + 2;
     let bytes = (3 * s.cin * wp + s.cin * 9 * WIDE_TILE.channels) * std::mem::size_of::<f32>();
     #[cfg(target_arch = "x86_64")]
-    if s.stride <= 2 && s.kernel == 3 && V3::try_new().is_some() {
+    if V3::try_new().is_some() {
+        let three = s.kernel == 3 && s.stride <= 2;
+        let pointwise = s.kernel == 1 && s.stride == 1 && s.padding == 0;
         // At stride 2 the rows' split into phases cost the narrow tile what it saved.
         if s.cout <= 8 {
-            return (s.stride == 1).then_some(NARROW_TILE);
+            return (s.kernel == 3 && s.stride == 1).then_some(NARROW_TILE);
         }
-        if bytes <= WIDE_TILE_BYTES {
+        if (three || pointwise) && bytes <= WIDE_TILE_BYTES {
             return Some(WIDE_TILE);
         }
     }
@@ -310,12 +322,12 @@ pub fn has_wide_tile(s: ConvShape) -> bool {
     simd_tile(s) == Some(WIDE_TILE)
 }
 
-/// [`conv_tile_with`] in AVX2 registers: `CO` channels x `XV` vectors of columns, a 3x3
-/// kernel at stride `STRIDE` (1 or 2). The taps of one input row are unrolled (a loop of
+/// [`conv_tile_with`] in AVX2 registers: `CO` channels x `XV` vectors of columns, a `K` x
+/// `K` kernel (3, or 1 at stride 1) at stride `STRIDE` (1 or 2). The taps of one input row are unrolled (a loop of
 /// three kept the accumulators in memory between rows).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-fn conv_tile_v3<const CO: usize, const XV: usize, const STRIDE: usize>(
+fn conv_tile_v3<const CO: usize, const XV: usize, const K: usize, const STRIDE: usize>(
     simd: V3,
     p: &ConvPlan,
     b: usize,
@@ -323,7 +335,6 @@ fn conv_tile_v3<const CO: usize, const XV: usize, const STRIDE: usize>(
     rb: usize,
     lanes: &mut [&mut [f32]],
 ) {
-    const K: usize = 3;
     let xb = 8 * XV;
     let (s, xp, wb, bias) = (p.s, p.xp, p.wb, p.bias);
     let (ho, wo, hp, wp) = (p.ho, p.wo, p.hp, p.wp);

@@ -738,17 +738,18 @@ mod tests {
     }
 
     /// More than 8 output channels: the wide AVX2 tile where the CPU has it (13 channels are
-    /// two full blocks and one of a single channel), at strides 1 and 2, rows shorter than,
-    /// equal to and longer than a tile, with and without padding, odd and even widths.
+    /// two full blocks and one of a single channel), 3x3 at strides 1 and 2 and 1x1, rows
+    /// shorter than, equal to and longer than a tile, with and without padding, odd and even
+    /// widths.
     #[test]
     fn wide_direct_convolution_matches_candle() {
-        let shape = |stride, padding, h, w| ConvShape {
+        let shape = |kernel, stride, padding, h, w| ConvShape {
             batch: 2,
             cin: 20,
             cout: 13,
             height: h,
             width: w,
-            kernel: 3,
+            kernel,
             stride,
             padding,
         };
@@ -761,11 +762,13 @@ mod tests {
             (3, 2, 0, 10, 40),
             (3, 2, 1, 1, 1),
             (3, 2, 0, 7, 33),
+            (1, 1, 0, 7, 37),
+            (1, 1, 0, 3, 16),
         ];
-        if kernels::has_wide_tile(shape(1, 1, 7, 37)) {
+        if kernels::has_wide_tile(shape(3, 1, 1, 7, 37)) {
             assert!(cases
                 .iter()
-                .all(|&(_, st, p, h, w)| kernels::has_wide_tile(shape(st, p, h, w))));
+                .all(|&(k, st, p, h, w)| kernels::has_wide_tile(shape(k, st, p, h, w))));
         }
         assert_conv_matches_candle(20, 13, &cases);
     }
@@ -785,11 +788,13 @@ mod tests {
         assert_conv_runs_like_candle(96, 96, &[(3, 1, 1, 6, 5), (3, 2, 1, 7, 6)], &im2col);
     }
 
-    /// Narrow 1x1 convolutions (the UNet's shortcuts) are one gemm per sample; a strided or
-    /// padded 1x1 still goes through candle.
+    /// 1x1 convolutions off the direct kernel's routes are one gemm per sample; a strided
+    /// or padded 1x1 goes through candle.
     #[test]
     fn pointwise_convolution_matches_candle() {
-        assert_conv_matches_candle(20, 6, &[(1, 1, 0, 7, 9), (1, 2, 0, 7, 9), (1, 1, 1, 5, 6)]);
+        let gemm = |c: &Conv2d, x: &Tensor| c.forward_pointwise(x).unwrap();
+        assert_conv_runs_like_candle(20, 6, &[(1, 1, 0, 7, 9)], &gemm);
+        assert_conv_matches_candle(20, 6, &[(1, 2, 0, 7, 9), (1, 1, 1, 5, 6)]);
     }
 
     /// Columns past [`IM2COL_BAND_VALUES`] go band by band: through `forward` (one band per
