@@ -189,7 +189,7 @@ fn conv_tile<'a>(p: &ConvPlan<'a>, b: usize, cb: usize, rb: usize, lanes: &mut [
                 simd.vectorize(|| conv_tile_v3::<6, 2, 3, 2>(simd, p, b, cb, rb, lanes))
             }
             (false, _, _) => {
-                simd.vectorize(|| conv_tile_v3::<4, 3, 3, 1>(simd, p, b, cb, rb, lanes))
+                simd.vectorize(|| conv_tile_v3::<4, 2, 3, 1>(simd, p, b, cb, rb, lanes))
             }
         };
     }
@@ -261,7 +261,7 @@ fn conv_tile_with<const FUSED: bool>(
 }
 
 /// A register tile of the AVX2 kernel: `channels` output channels x `vectors` 8-lane
-/// vectors of output columns, 12 accumulators either way (AVX2 has 16 registers).
+/// vectors of output columns, one accumulator register each (AVX2 has 16 registers).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct SimdTile {
     channels: usize,
@@ -280,11 +280,12 @@ const WIDE_TILE: SimdTile = SimdTile {
     channels: 6,
     vectors: 2,
 };
-/// Layers with at most 8 (the autoencoder's 3 to 8 at full resolution): 4 channels x 24
-/// columns, 3 input vectors and 4 weights per 12 multiply-adds.
+/// Layers with at most 8 (the autoencoder's 3 to 8 at full resolution): 4 channels x 16
+/// columns, 8 accumulators. 4 x 24 (12 accumulators, 3 input vectors, a broadcast: all 16
+/// registers) spilled and ran at half the speed.
 const NARROW_TILE: SimdTile = SimdTile {
     channels: 4,
-    vectors: 3,
+    vectors: 2,
 };
 
 /// Bytes that one output row of the wide tile reads, at most: three padded input rows of
