@@ -294,9 +294,10 @@ fn environ_of(pid: u32) -> String {
     String::from_utf8_lossy(&raw).replace('\0', "\n")
 }
 
-/// didsee re-executes itself with glibc heap tunables and candle's pool spin off
-/// (service/src/tuning.rs): same pid, so signals and supervisors still reach it. Other
-/// tunables a user set are kept; a user's own heap thresholds and spin limit win.
+/// didsee re-executes itself with glibc heap tunables, candle's pool spin off and its pool
+/// workers gone (service/src/tuning.rs): same pid, so signals and supervisors still reach
+/// it. Other tunables a user set are kept; a user's own heap thresholds, spin limit and
+/// thread counts win.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 #[test]
 fn daemon_runs_tuned_unless_the_user_chose() {
@@ -307,6 +308,7 @@ fn daemon_runs_tuned_unless_the_user_chose() {
             .env_remove("DIDSEE_TUNED")
             .env_remove("GLIBC_TUNABLES")
             .env_remove("CANDLE_BARRIER_POOL_SPIN_LIMIT")
+            .env_remove("CANDLE_NUM_THREADS")
             .env_remove("RAYON_NUM_THREADS")
             .envs(env.iter().copied());
         let p = Proc::spawn(cmd);
@@ -325,6 +327,7 @@ fn daemon_runs_tuned_unless_the_user_chose() {
     assert!(env.contains("GLIBC_TUNABLES=glibc.malloc."), "{env}");
     assert!(ours.iter().all(|t| env.contains(t)), "{env}");
     assert!(has_line(&env, "CANDLE_BARRIER_POOL_SPIN_LIMIT=0"), "{env}");
+    assert!(has_line(&env, "CANDLE_NUM_THREADS=1"), "{env}");
     let threads = env
         .lines()
         .find_map(|l| l.strip_prefix("RAYON_NUM_THREADS="))
@@ -354,6 +357,7 @@ fn daemon_runs_tuned_unless_the_user_chose() {
         &[
             ("GLIBC_TUNABLES", "glibc.malloc.mmap_threshold=65536"),
             ("CANDLE_BARRIER_POOL_SPIN_LIMIT", "5"),
+            ("CANDLE_NUM_THREADS", "2"),
             ("RAYON_NUM_THREADS", "1"),
         ],
     );
@@ -363,6 +367,7 @@ fn daemon_runs_tuned_unless_the_user_chose() {
     );
     assert!(!env.contains("trim_threshold"), "{env}");
     assert!(has_line(&env, "CANDLE_BARRIER_POOL_SPIN_LIMIT=5"), "{env}");
+    assert!(has_line(&env, "CANDLE_NUM_THREADS=2"), "{env}");
     assert!(has_line(&env, "RAYON_NUM_THREADS=1"), "{env}");
     // Nothing to set: no re-execution.
     assert!(!env.contains("DIDSEE_TUNED"), "{env}");

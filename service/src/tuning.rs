@@ -8,6 +8,11 @@
 //!   operation before they sleep. On a 2-core machine, with gemm's two threads also there,
 //!   that spinning takes a core from the thread that has the next operation to run. candle
 //!   reads `CANDLE_BARRIER_POOL_SPIN_LIMIT` when the pool starts.
+//! - **No element-wise pool workers.** The model's heavy kernels run on rayon's pool; a
+//!   second pool of candle's for the element-wise ops left between them (adds, copies)
+//!   had more threads than cores competing with rayon's. With `CANDLE_NUM_THREADS=1` those
+//!   ops run on the calling thread alone (and the spin limit above has no worker to act on
+//!   unless the user chose more threads).
 //! - **The thread count.** Unless `RAYON_NUM_THREADS` is set, candle works out its thread
 //!   count again for every matrix product, reading `/proc/cpuinfo` each time (about 180
 //!   times per 320x240 request). Setting it to the count candle would choose (one per physical
@@ -27,6 +32,9 @@ pub const MALLOC_TUNABLES: &str =
 
 /// candle's pool workers sleep at once after each operation.
 pub const CANDLE_SPIN: (&str, &str) = ("CANDLE_BARRIER_POOL_SPIN_LIMIT", "0");
+
+/// candle's element-wise ops on the calling thread, without pool workers.
+pub const CANDLE_THREADS: (&str, &str) = ("CANDLE_NUM_THREADS", "1");
 
 /// The variable both candle and rayon read their thread count from.
 pub const THREADS_VAR: &str = "RAYON_NUM_THREADS";
@@ -68,8 +76,10 @@ pub fn reexec_tuned() {
         if let Some(t) = glibc_tunables() {
             set.push(("GLIBC_TUNABLES", t));
         }
-        if std::env::var_os(CANDLE_SPIN.0).is_none() {
-            set.push((CANDLE_SPIN.0, CANDLE_SPIN.1.to_string()));
+        for (var, value) in [CANDLE_SPIN, CANDLE_THREADS] {
+            if std::env::var_os(var).is_none() {
+                set.push((var, value.to_string()));
+            }
         }
         if std::env::var_os(THREADS_VAR).is_none() {
             let threads = candle_core::utils::get_num_threads();
