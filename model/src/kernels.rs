@@ -1,10 +1,12 @@
-//! CPU inference kernels for the small-channel layers candle 0.11 handles slowly.
+//! CPU inference kernels for the layers candle 0.11 handles slowly.
 //!
 //! candle's CPU convolution is im2col + gemm with a single-threaded layout copy, slow at 8-32
 //! channels and full image resolution, and its GroupNorm makes five passes over memory. The
 //! embedded model's VAE spends almost all its time in exactly those layers, so they get direct
-//! kernels here. They are forward-only: [`crate::layers`] uses them when no gradient is being
-//! recorded and falls back to candle's differentiable ops otherwise.
+//! kernels here; with AVX2 register tiles (picked at run time) the direct convolution also
+//! beats im2col + gemm on the UNet's layers while their rows fit in the cache. They are
+//! forward-only: [`crate::layers`] uses them when no gradient is being recorded and falls
+//! back to candle's differentiable ops otherwise.
 
 use multiversion::multiversion;
 use multiversion::target::selected_target;
@@ -80,9 +82,10 @@ fn split_phases(xp: &mut [f32], wp: usize) {
 /// [B, Cout, Ho, Wo].
 ///
 /// The input is copied once into zero-padded planes so the inner loop has no bounds
-/// branches; a tile of `CO_BLOCK` output channels x `X_BLOCK` columns stays in registers
-/// while it accumulates over every input channel and kernel tap. Tasks are
-/// (sample, channel block, row block); each writes its rows of the output in place.
+/// branches; a tile of output channels x columns ([`simd_tile`] where the CPU has AVX2,
+/// else `CO_BLOCK` x `X_BLOCK`) stays in registers while it accumulates over every input
+/// channel and kernel tap. Tasks are (sample, channel block, row block); each writes its
+/// rows of the output in place.
 pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
     let (ho, wo) = s.out_size();
     let (k, st) = (s.kernel, s.stride);
@@ -324,8 +327,8 @@ pub fn has_wide_tile(s: ConvShape) -> bool {
 }
 
 /// [`conv_tile_with`] in AVX2 registers: `CO` channels x `XV` vectors of columns, a `K` x
-/// `K` kernel (3, or 1 at stride 1) at stride `STRIDE` (1 or 2). The taps of one input row are unrolled (a loop of
-/// three kept the accumulators in memory between rows).
+/// `K` kernel (3, or 1 at stride 1) at stride `STRIDE` (1 or 2). The taps of one input row
+/// are unrolled (a loop of three kept the accumulators in memory between rows).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 fn conv_tile_v3<const CO: usize, const XV: usize, const K: usize, const STRIDE: usize>(
