@@ -773,8 +773,9 @@ mod tests {
         assert_conv_matches_candle(20, 13, &cases);
     }
 
-    /// im2col + gemm (the route of wide layers whose rows leave the cache, and of strided
-    /// ones): the bias folded into the gemm, and (96 x 96 x 9 weights) added after it.
+    /// im2col + gemm (the route of wide layers whose rows leave the cache, and of every wide
+    /// layer on a CPU without AVX2): the bias folded into the gemm, and (96 x 96 x 9
+    /// weights) added after it.
     #[test]
     fn im2col_convolution_matches_candle() {
         let im2col = |c: &Conv2d, x: &Tensor| c.forward_im2col(x).unwrap();
