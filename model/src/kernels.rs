@@ -172,6 +172,19 @@ struct ConvPlan<'a> {
     wp: usize,
 }
 
+impl ConvPlan<'_> {
+    /// The bias of channel block `cb` of `N` channels, zero past Cout (and without a bias).
+    fn block_bias<const N: usize>(&self, cb: usize) -> [f32; N] {
+        std::array::from_fn(|lane| {
+            let co = cb * N + lane;
+            match self.bias {
+                Some(b) if co < self.s.cout => b[co],
+                _ => 0.0,
+            }
+        })
+    }
+}
+
 /// One parallel task of [`conv2d`]: `CO_BLOCK` output channels of `ROW_BLOCK` rows of sample
 /// `b`, written into `lanes` (those rows of each channel below Cout). Compiled for AVX-512
 /// and AVX2 as well as the baseline and picked at run time. The sums keep their order in
@@ -211,20 +224,14 @@ fn conv_tile_with<const FUSED: bool>(
     rb: usize,
     lanes: &mut [&mut [f32]],
 ) {
-    let (s, xp, wb, bias) = (p.s, p.xp, p.wb, p.bias);
+    let (s, xp, wb) = (p.s, p.xp, p.wb);
     let (ho, wo, hp, wp) = (p.ho, p.wo, p.hp, p.wp);
     let (k, st) = (s.kernel, s.stride);
     let kk = k * k;
     let (y0, y1) = (rb * ROW_BLOCK, ((rb + 1) * ROW_BLOCK).min(ho));
     let w_blk = &wb[cb * s.cin * kk * CO_BLOCK..(cb + 1) * s.cin * kk * CO_BLOCK];
     debug_assert!(p.tile.is_none());
-    let mut init = [0f32; CO_BLOCK];
-    for (lane, v) in init.iter_mut().enumerate() {
-        let co = cb * CO_BLOCK + lane;
-        if co < s.cout {
-            *v = bias.map_or(0.0, |bv| bv[co]);
-        }
-    }
+    let init: [f32; CO_BLOCK] = p.block_bias(cb);
     let x_b = &xp[b * s.cin * hp * wp..(b + 1) * s.cin * hp * wp];
     for oy in y0..y1 {
         for x0 in (0..wo).step_by(X_BLOCK) {
@@ -340,17 +347,11 @@ fn conv_tile_v3<const CO: usize, const XV: usize, const K: usize, const STRIDE: 
     lanes: &mut [&mut [f32]],
 ) {
     let xb = 8 * XV;
-    let (s, xp, wb, bias) = (p.s, p.xp, p.wb, p.bias);
+    let (s, xp, wb) = (p.s, p.xp, p.wb);
     let (ho, wo, hp, wp) = (p.ho, p.wo, p.hp, p.wp);
     let (y0, y1) = (rb * ROW_BLOCK, ((rb + 1) * ROW_BLOCK).min(ho));
     let w_blk = &wb[cb * s.cin * K * K * CO..(cb + 1) * s.cin * K * K * CO];
-    let mut init = [0f32; CO];
-    for (lane, v) in init.iter_mut().enumerate() {
-        let co = cb * CO + lane;
-        if co < s.cout {
-            *v = bias.map_or(0.0, |bv| bv[co]);
-        }
-    }
+    let init: [f32; CO] = p.block_bias(cb);
     let x_b = &xp[b * s.cin * hp * wp..(b + 1) * s.cin * hp * wp];
     for oy in y0..y1 {
         for x0 in (0..wo).step_by(xb) {
