@@ -8,7 +8,7 @@ use crate::blocks::conv1x1;
 use crate::error::Result;
 use crate::flash_attention::flash_attention;
 use crate::layers::{
-    geglu, group_norm, layer_norm, softmax_scaled_last_dim, values, GroupNorm, LayerNorm,
+    geglu, group_norm, layer_norm, softmax_scaled_last_dim, with_values, GroupNorm, LayerNorm,
 };
 
 /// Bytes of attention scores one chunk of queries may hold (f32, every sample and head).
@@ -33,14 +33,13 @@ pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, rows: usize) -> Re
         .iter()
         .all(|t| matches!(t.device(), Device::Cpu) && t.dtype() == DType::F32);
     if untracked && cpu_f32 && n > 0 && m > 0 && d > 0 {
-        let out = flash_attention(
-            &values(q)?,
-            &values(k)?,
-            &values(v)?,
-            (b * h, bk * h),
-            (n, m, d),
-            scale as f32,
-        );
+        let out = with_values(q, |q| {
+            with_values(k, |k| {
+                with_values(v, |v| {
+                    flash_attention(q, k, v, (b * h, bk * h), (n, m, d), scale as f32)
+                })
+            })
+        })???;
         return Ok(Tensor::from_vec(out, (b, h, n, d), q.device())?);
     }
     let repeat = |t: &Tensor| -> Result<Tensor> {

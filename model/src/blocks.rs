@@ -4,7 +4,7 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{linear, Conv2dConfig, Linear, VarBuilder};
 
 use crate::kernels;
-use crate::layers::{conv2d, group_norm, values, Conv2d, GroupNorm};
+use crate::layers::{conv2d, group_norm, with_values, Conv2d, GroupNorm};
 
 use crate::error::Result;
 
@@ -129,7 +129,7 @@ impl Upsample2D {
         let (th, tw) = size.unwrap_or((2 * h, 2 * w));
         let cpu_f32 = matches!(x.device(), Device::Cpu) && x.dtype() == DType::F32;
         let up = if cpu_f32 && !x.track_op() && (th, tw) == (2 * h, 2 * w) {
-            let planes = kernels::upsample_nearest_2x(&values(x)?, b * c, h, w);
+            let planes = with_values(x, |x| kernels::upsample_nearest_2x(x, b * c, h, w))?;
             Tensor::from_vec(planes, (b, c, th, tw), x.device())?
         } else {
             x.upsample_nearest2d(th, tw)?
@@ -141,6 +141,7 @@ impl Upsample2D {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::layers::values;
 
     /// The doubling kernel gives candle's nearest upsampling exactly.
     #[test]

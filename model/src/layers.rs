@@ -25,6 +25,23 @@ pub(crate) fn values(t: &Tensor) -> Result<Vec<f32>> {
     Ok(t.flatten_all()?.to_vec1::<f32>()?)
 }
 
+/// `f` of a tensor's values: read in place when the tensor is a contiguous CPU f32 one (the
+/// usual case; a copy of each kernel's input was a tenth of a request's time in memmove),
+/// from a [`values`] copy otherwise.
+pub(crate) fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    {
+        let (storage, layout) = t.storage_and_layout();
+        if let (candle_core::Storage::Cpu(cpu), Some((start, end))) =
+            (&*storage, layout.contiguous_offsets())
+        {
+            if let Ok(data) = cpu.as_slice::<f32>() {
+                return Ok(f(&data[start..end]));
+            }
+        }
+    }
+    Ok(f(&values(t)?))
+}
+
 /// 2-D convolution with a square kernel (`weight` [Cout, Cin, k, k]).
 #[derive(Debug, Clone)]
 pub struct Conv2d {
@@ -184,7 +201,7 @@ impl Conv2d {
             (None, _) => (self.weight.reshape((cout, taps))?, taps),
         };
         let cols = Tensor::from_vec(
-            kernels::im2col(&values(x)?, shape, fold),
+            with_values(x, |x| kernels::im2col(x, shape, fold))?,
             (b, rows, ho * wo),
             x.device(),
         )?;
@@ -229,7 +246,7 @@ impl Conv2d {
             Some(b) => values(b)?,
             None => vec![0.0; s.cout],
         };
-        let xp = kernels::padded_planes(&values(x)?, s);
+        let xp = with_values(x, |x| kernels::padded_planes(x, s))?;
         let plane = ho * wo;
         let mut out = vec![0f32; s.batch * s.cout * plane];
         for sample in 0..s.batch {
@@ -242,17 +259,18 @@ impl Conv2d {
                     (taps, n),
                     x.device(),
                 )?;
-                let y = values(&weight.matmul(&cols)?)?;
                 let first = sample * s.cout * plane + rows.start * wo;
-                for ((dst, src), &b) in out[first..]
-                    .chunks_mut(plane)
-                    .zip(y.chunks_exact(n))
-                    .zip(&bias)
-                {
-                    for (d, &v) in dst[..n].iter_mut().zip(src) {
-                        *d = v + b;
+                with_values(&weight.matmul(&cols)?, |y| {
+                    for ((dst, src), &b) in out[first..]
+                        .chunks_mut(plane)
+                        .zip(y.chunks_exact(n))
+                        .zip(&bias)
+                    {
+                        for (d, &v) in dst[..n].iter_mut().zip(src) {
+                            *d = v + b;
+                        }
                     }
-                }
+                })?;
                 oy = rows.end;
             }
         }
@@ -591,7 +609,7 @@ pub fn geglu(h: &Tensor) -> Result<Tensor> {
     if let Some(last) = dims.last_mut() {
         *last = half;
     }
-    let out = kernels::geglu(&values(h)?, half);
+    let out = with_values(h, |h| kernels::geglu(h, half))?;
     Ok(Tensor::from_vec(out, dims, h.device())?)
 }
 
@@ -619,7 +637,7 @@ pub fn softmax_scaled_last_dim(x: &Tensor, scale: f64) -> Result<Tensor> {
     if !cpu_f32 || row == 0 {
         return Ok(candle_nn::ops::softmax_last_dim(&scaled()?)?);
     }
-    let out = kernels::softmax_rows(&values(x)?, row, scale as f32);
+    let out = with_values(x, |x| kernels::softmax_rows(x, row, scale as f32))?;
     Ok(Tensor::from_vec(out, x.dims(), x.device())?)
 }
 
