@@ -18,7 +18,7 @@
 //!   times per 320x240 request). Setting it to the count candle would choose (one per physical
 //!   core) makes that one read at start; the kernels' own rayon pool takes the same count.
 //!
-//! docs/measurements.md has the runs that measured both settings.
+//! docs/measurements.md has the runs that measured these settings.
 //!
 //! Re-executing (same pid, so supervisors and signals are unaffected) avoids an `unsafe` call
 //! to `mallopt`. A variable the user set is kept as it is.
