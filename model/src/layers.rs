@@ -95,13 +95,16 @@ impl Conv2d {
                 padding: c.padding,
             })
         };
-        let direct = cpu_f32
+        // What every route of this project's own takes: a plain square convolution on CPU f32
+        // whose padded input holds at least one kernel window.
+        let plain = cpu_f32
             && kh == kw
             && xc == cin
             && c.groups == 1
             && c.dilation == 1
             && h + 2 * c.padding >= kh
-            && w + 2 * c.padding >= kw
+            && w + 2 * c.padding >= kw;
+        let direct = plain
             && if training {
                 taps <= 32 * 9
             } else {
@@ -124,28 +127,10 @@ impl Conv2d {
                 },
             )?);
         }
-        if cpu_f32
-            && !training
-            && kh == kw
-            && kh > 1
-            && xc == cin
-            && c.groups == 1
-            && c.dilation == 1
-            && h + 2 * c.padding >= kh
-            && w + 2 * c.padding >= kw
-        {
+        if plain && !training && kh > 1 {
             return self.forward_im2col(x);
         }
-        if cpu_f32
-            && !training
-            && kh == 1
-            && kw == 1
-            && xc == cin
-            && c.groups == 1
-            && c.dilation == 1
-            && c.stride == 1
-            && c.padding == 0
-        {
+        if plain && !training && kh == 1 && c.stride == 1 && c.padding == 0 {
             return self.forward_pointwise(x);
         }
         let y = x.conv2d(&self.weight, c.padding, c.stride, c.dilation, c.groups)?;
