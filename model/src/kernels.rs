@@ -63,10 +63,15 @@ fn zero_padded(x: &[f32], s: ConvShape, wp: usize) -> Vec<f32> {
     xp
 }
 
+/// Where a row of `wp` values split by [`split_phases`] holds its odd columns.
+fn odd_columns_start(wp: usize) -> usize {
+    wp.div_ceil(2)
+}
+
 /// Rewrites every row of `wp` values of `xp` as its even columns followed by its odd ones,
 /// so that a stride-2 tile loads each tap's inputs as one contiguous run.
 fn split_phases(xp: &mut [f32], wp: usize) {
-    let half = wp.div_ceil(2);
+    let half = odd_columns_start(wp);
     xp.par_chunks_mut(wp * 64).for_each(|rows| {
         let mut tmp = vec![0f32; wp];
         for row in rows.chunks_exact_mut(wp) {
@@ -97,7 +102,6 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
     let wp = (s.width + 2 * s.padding).max((wo_tiles - 1) * st + k);
     let mut xp = zero_padded(x, s, wp);
     // The AVX2 tiles at stride 2 read each padded row as its even columns, then its odd ones.
-    let phase_offset = wp.div_ceil(2);
     if tile.is_some() && st == 2 {
         split_phases(&mut xp, wp);
     }
@@ -138,7 +142,6 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
     let plan = ConvPlan {
         s,
         tile,
-        phase_offset,
         xp: &xp,
         wb: &wb,
         bias,
@@ -159,8 +162,6 @@ struct ConvPlan<'a> {
     /// The AVX2 tile, if one runs this convolution; else the portable [`CO_BLOCK`] x
     /// [`X_BLOCK`] one.
     tile: Option<SimdTile>,
-    /// Where a padded row's odd columns start, when an AVX2 tile runs at stride 2.
-    phase_offset: usize,
     /// The zero-padded input.
     xp: &'a [f32],
     /// The weights as `[co_block][ci][ky][kx][co_block]`, `co_block` the tile's channels.
@@ -370,7 +371,8 @@ fn conv_tile_v3<const CO: usize, const XV: usize, const K: usize, const STRIDE: 
                 let odd = if STRIDE == 1 {
                     main
                 } else {
-                    &x_b[at + p.phase_offset + x0..at + p.phase_offset + x0 + xb]
+                    let odd = at + odd_columns_start(wp) + x0;
+                    &x_b[odd..odd + xb]
                 };
                 for kx in 0..K {
                     let piece = match (STRIDE, kx) {
@@ -762,9 +764,10 @@ struct GroupAffine<'a> {
 }
 
 /// One (sample, group) of [`group_norm`]: its statistics, then every channel's output.
-/// Compiled for AVX-512 and AVX2 as well as the baseline and picked at run time; the same
-/// operations in the same order in every version (no fused multiply-add), so the results
-/// are too.
+/// Compiled for AVX-512 and AVX2 as well as the baseline and picked at run time. Without
+/// SiLU every version does the same operations in the same order (no fused multiply-add),
+/// so the results are equal; with SiLU, where the CPU has AVX2, [`affine_silu_v3`] uses the
+/// vector exp and fused multiply-adds (within a few ulp of the scalar loop).
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2"))]
 fn normalise_group(p: &GroupAffine, o: &mut [f32], xs: &[f32]) {
     let (mean, rstd) = group_stats(xs, p.eps);
