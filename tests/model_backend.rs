@@ -53,6 +53,7 @@ fn daemon_serves_the_model_and_matches_the_pipeline() {
         height: h as usize,
         rgb: &rgb,
         depth_m: &depth_m,
+        measured: None,
         range_m: [0.3, 1.5],
     };
     let (want, _) = local.predict(&[input], true).unwrap();

@@ -66,6 +66,7 @@ mod tests {
             height: h,
             rgb: &rgb,
             depth_m: &depth,
+            measured: None,
             range_m: m.config.default_range_m,
         };
         let (a, _) = m.predict(&[frame], true).unwrap();

@@ -110,6 +110,12 @@ pub fn model_input_depth(
     depth_m
 }
 
+/// Which pixels of a raw map (NaN = missing) the sensor measured: those that
+/// [`model_input_depth`] leaves as they are. The `validity_channel` depth input carries this.
+pub fn measured_pixels(raw_m: &[f32]) -> Vec<bool> {
+    raw_m.iter().map(|d| d.is_finite()).collect()
+}
+
 /// The range `auto` normalises with: the model's own training range when the frame's valid
 /// depth (1st to 99th percentile) lies inside it, else that percentile span widened by 10 %
 /// on each side (and at least 0.2 m wide), so that a frame outside the training range is not
@@ -138,6 +144,7 @@ pub fn auto_range(depth_m: &[f32], trained: DepthRange) -> DepthRange {
 struct Prepared {
     rgb: Vec<u8>,
     depth_m: Vec<f32>,
+    measured: Vec<bool>,
     range: DepthRange,
 }
 
@@ -163,6 +170,7 @@ impl ModelBackend {
         Prepared {
             rgb,
             depth_m,
+            measured: measured_pixels(input.depth_m),
             range,
         }
     }
@@ -205,6 +213,7 @@ impl Backend for ModelBackend {
                 height: i.height,
                 rgb: &p.rgb,
                 depth_m: &p.depth_m,
+                measured: Some(&p.measured),
                 range_m: [p.range.min_m, p.range.max_m],
             })
             .collect();
@@ -266,6 +275,65 @@ mod tests {
         min_m: 0.3,
         max_m: 1.5,
     };
+
+    /// The network's own depth for a frame whose every 7th pixel is a hole, once with the
+    /// holes missing and once with them already holding the fill's depth.
+    fn with_and_without_holes(model: Option<std::path::PathBuf>) -> (Vec<f32>, Vec<f32>) {
+        let mut backend = ModelBackend::load(&BackendSpec {
+            name: "didsee".into(),
+            model,
+            ..Default::default()
+        })
+        .unwrap();
+        let (w, h) = (64, 48);
+        let color: Vec<u8> = (0..w * h * 3).map(|i| (i * 37 % 251) as u8).collect();
+        let raw: Vec<f32> = (0..w * h)
+            .map(|i| {
+                if i % 7 == 0 {
+                    f32::NAN
+                } else {
+                    0.5 + (i % w) as f32 * 0.01
+                }
+            })
+            .collect();
+        let filled = model_input_depth(&raw, w, h, TRAINED);
+        let mut run = |depth_m: &[f32]| {
+            let input = BackendInput {
+                width: w,
+                height: h,
+                color: &color,
+                color_encoding: ColorEncoding::Rgb8,
+                depth_m,
+                range: Some(TRAINED),
+                want_semantic: false,
+                model_only: true,
+            };
+            let mut out = BackendOutput::default();
+            backend.complete(&input, &mut out).unwrap();
+            out.depth_m
+        };
+        (run(&raw), run(&filled))
+    }
+
+    #[test]
+    fn the_network_sees_the_holes_only_through_a_validity_channel() {
+        let (holes, filled) = with_and_without_holes(None);
+        assert_eq!(holes, filled, "replicated depth: the fill hides the holes");
+
+        let dir = tempfile::tempdir().unwrap();
+        embedded::export(dir.path()).unwrap();
+        let path = dir.path().join("didsee.json");
+        let config = std::fs::read_to_string(&path).unwrap();
+        let marked = config.replacen('{', r#"{"depth_input": "validity_channel","#, 1);
+        std::fs::write(&path, marked).unwrap();
+        let (holes, filled) = with_and_without_holes(Some(dir.path().to_path_buf()));
+        let moved = holes.iter().zip(&filled).filter(|(a, b)| a != b).count();
+        assert!(
+            moved > holes.len() / 2,
+            "{moved} of {} pixels moved",
+            holes.len()
+        );
+    }
 
     #[test]
     fn auto_range_keeps_the_training_range_for_frames_inside_it() {

@@ -103,6 +103,7 @@ fn pipeline(c: &mut Criterion) {
             height: h,
             rgb: &rgb,
             depth_m: &depth,
+            measured: None,
             range_m: [0.3, 1.5],
         };
         for semantic in [false, true] {

@@ -590,6 +590,31 @@ pub enum TargetInput {
     Noise,
 }
 
+/// What the three channels of the sensor-depth image hold before the VAE encodes it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DepthInput {
+    /// The hole-filled depth in all three channels (the paper's preprocessing, as Marigold's).
+    #[default]
+    Replicated,
+    /// Filled depth in the first two channels; the third is +1 where the sensor measured the
+    /// depth and -1 where the fill invented it. Filling with the nearest valid depth paints a
+    /// transparent object's holes with the table behind it, so without this channel the
+    /// network cannot see where the sensor failed, which is the best cue for glass and metal.
+    ValidityChannel,
+}
+
+impl DepthInput {
+    /// The third channel's value at a pixel the sensor measured (`true`) or not.
+    pub fn third_channel(self, measured: bool, depth: f32) -> f32 {
+        match self {
+            Self::Replicated => depth,
+            Self::ValidityChannel if measured => 1.0,
+            Self::ValidityChannel => -1.0,
+        }
+    }
+}
+
 fn default_range() -> [f32; 2] {
     [0.3, 1.5]
 }
@@ -611,6 +636,9 @@ pub struct DidSeeConfig {
     pub cross_task_attention: bool,
     #[serde(default = "target_zeros")]
     pub target_input: TargetInput,
+    /// How the sensor depth is laid out in the image the VAE encodes (default: replicated).
+    #[serde(default, skip_serializing_if = "is_replicated")]
+    pub depth_input: DepthInput,
     /// The CLIP embedding of the empty prompt, tensor `empty_prompt_embedding` [1, T, D].
     #[serde(default = "default_embedding_file")]
     pub empty_prompt_embedding: String,
@@ -642,6 +670,10 @@ pub struct DidSeeConfig {
     pub initialised_from: Option<String>,
 }
 
+fn is_replicated(d: &DepthInput) -> bool {
+    *d == DepthInput::Replicated
+}
+
 fn target_zeros() -> TargetInput {
     TargetInput::Zeros
 }
@@ -652,6 +684,7 @@ impl Default for DidSeeConfig {
             task_switcher: true,
             cross_task_attention: true,
             target_input: TargetInput::Zeros,
+            depth_input: DepthInput::Replicated,
             empty_prompt_embedding: default_embedding_file(),
             default_range_m: default_range(),
             palette: default_palette(),

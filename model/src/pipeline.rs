@@ -8,7 +8,9 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 
 use crate::attention::SelfAttentionMode;
-use crate::config::{DidSeeConfig, SchedulerConfig, TargetInput, UNetConfig, VaeConfig};
+use crate::config::{
+    DepthInput, DidSeeConfig, SchedulerConfig, TargetInput, UNetConfig, VaeConfig,
+};
 use crate::embeddings::TaskSwitcher;
 use crate::error::{ModelError, Result};
 use crate::folder::ModelSource;
@@ -25,6 +27,10 @@ pub struct FrameInput<'a> {
     pub rgb: &'a [u8],
     /// H*W metres, every value finite (values outside the range are clipped).
     pub depth_m: &'a [f32],
+    /// H*W: whether the sensor measured each pixel's depth (`false`: the fill made it up).
+    /// Read by models whose `depth_input` is `validity_channel`; `None` means every pixel
+    /// was measured.
+    pub measured: Option<&'a [bool]>,
     /// [min, max] metres the depth is normalised into.
     pub range_m: [f32; 2],
 }
@@ -328,15 +334,7 @@ impl DidSee {
             for c in 0..3 {
                 rgb.extend((0..w * h).map(|i| f.rgb[3 * i + c] as f32 / 255.0 * 2.0 - 1.0));
             }
-            let [lo, hi] = f.range_m;
-            let norm: Vec<f32> = f
-                .depth_m
-                .iter()
-                .map(|&d| 2.0 * (d.clamp(lo, hi) - lo) / (hi - lo) - 1.0)
-                .collect();
-            for _ in 0..3 {
-                depth.extend_from_slice(&norm);
-            }
+            extend_depth_image(&mut depth, f, self.config.depth_input);
         }
         let images = Tensor::cat(
             &[
@@ -536,6 +534,25 @@ fn per_image(batch: &Tensor, f: impl Fn(&Tensor) -> Result<Tensor>) -> Result<Te
     Ok(Tensor::cat(&parts, 0)?)
 }
 
+/// Appends the three channels of the image the VAE encodes for `f`'s depth: the depth
+/// normalised by the frame's range into [-1, 1], laid out as `layout` says.
+fn extend_depth_image(out: &mut Vec<f32>, f: &FrameInput<'_>, layout: DepthInput) {
+    let [lo, hi] = f.range_m;
+    let norm: Vec<f32> = f
+        .depth_m
+        .iter()
+        .map(|&d| 2.0 * (d.clamp(lo, hi) - lo) / (hi - lo) - 1.0)
+        .collect();
+    out.extend_from_slice(&norm);
+    out.extend_from_slice(&norm);
+    let measured = |i: usize| f.measured.is_none_or(|m| m[i]);
+    out.extend(
+        norm.iter()
+            .enumerate()
+            .map(|(i, &d)| layout.third_channel(measured(i), d)),
+    );
+}
+
 fn check_frame(f: &FrameInput<'_>, w: usize, h: usize) -> Result<()> {
     if (f.width, f.height) != (w, h) {
         return Err(ModelError::Invalid(format!(
@@ -555,6 +572,14 @@ fn check_frame(f: &FrameInput<'_>, w: usize, h: usize) -> Result<()> {
         return Err(ModelError::Invalid(format!(
             "range_m: [{lo}, {hi}] must be finite with min < max"
         )));
+    }
+    if let Some(m) = f.measured {
+        if m.len() != w * h {
+            return Err(ModelError::Invalid(format!(
+                "measured: {} values for {w}x{h}",
+                m.len()
+            )));
+        }
     }
     let missing = f.depth_m.iter().filter(|d| !d.is_finite()).count();
     if missing > 0 {
@@ -582,4 +607,69 @@ fn seeded_noise(dims: &[usize], device: &Device) -> Result<Tensor> {
         })
         .collect();
     Ok(Tensor::from_vec(v, dims, device)?.to_dtype(DType::F32)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame<'a>(depth_m: &'a [f32], measured: Option<&'a [bool]>) -> FrameInput<'a> {
+        FrameInput {
+            width: depth_m.len(),
+            height: 1,
+            rgb: &[],
+            depth_m,
+            measured,
+            range_m: [0.5, 1.5],
+        }
+    }
+
+    #[test]
+    fn the_validity_channel_marks_the_pixels_the_fill_made_up() {
+        let depth = [0.5, 1.0, 1.5, 2.0];
+        let measured = [true, false, true, false];
+        let mut image = Vec::new();
+        extend_depth_image(
+            &mut image,
+            &frame(&depth, Some(&measured)),
+            DepthInput::ValidityChannel,
+        );
+        let norm = [-1.0, 0.0, 1.0, 1.0];
+        assert_eq!(image[..4], norm);
+        assert_eq!(image[4..8], norm);
+        assert_eq!(image[8..], [1.0, -1.0, 1.0, -1.0]);
+
+        // No mask: every pixel counts as measured.
+        image.clear();
+        extend_depth_image(
+            &mut image,
+            &frame(&depth, None),
+            DepthInput::ValidityChannel,
+        );
+        assert_eq!(image[8..], [1.0; 4]);
+    }
+
+    #[test]
+    fn replicated_depth_ignores_the_mask() {
+        let depth = [0.5, 1.0];
+        let mut image = Vec::new();
+        extend_depth_image(
+            &mut image,
+            &frame(&depth, Some(&[false, false])),
+            DepthInput::Replicated,
+        );
+        assert_eq!(image, [-1.0, 0.0, -1.0, 0.0, -1.0, 0.0]);
+    }
+
+    #[test]
+    fn didsee_json_names_the_depth_input() {
+        let c: DidSeeConfig =
+            serde_json::from_str(r#"{"depth_input": "validity_channel"}"#).expect("valid config");
+        assert_eq!(c.depth_input, DepthInput::ValidityChannel);
+        let c: DidSeeConfig = serde_json::from_str("{}").expect("valid config");
+        assert_eq!(c.depth_input, DepthInput::Replicated);
+        let e = serde_json::from_str::<DidSeeConfig>(r#"{"depth_input": "mask"}"#)
+            .expect_err("unknown layout");
+        assert!(e.to_string().contains("validity_channel"), "{e}");
+    }
 }

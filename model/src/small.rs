@@ -191,6 +191,7 @@ mod tests {
             height: h,
             rgb: &rgb,
             depth_m: &depth,
+            measured: None,
             range_m: [0.3, 1.5],
         };
         let (out, _) = m.predict(&[f], true).unwrap();

@@ -28,6 +28,7 @@ fn frame<'a>(width: usize, height: usize, rgb: &'a [u8], depth: &'a [f32]) -> Fr
         height,
         rgb,
         depth_m: depth,
+        measured: None,
         range_m: [0.3, 1.5],
     }
 }

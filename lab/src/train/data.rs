@@ -14,13 +14,16 @@ use indicatif::ProgressBar;
 use crate::data::Dataset;
 use crate::synth::rng::Rng;
 use crate::LabError;
-use didsee_backends::model::model_input_depth;
+use didsee_backends::model::{measured_pixels, model_input_depth};
+use didsee_model::config::DepthInput;
 
 /// One prepared frame (all maps `width * height`, row-major).
 struct Frame {
     rgb: Vec<u8>,
     /// Hole-filled sensor depth, normalised to [-1, 1].
     depth_in: Vec<f32>,
+    /// Whether the sensor measured each pixel (the fill left it as it was).
+    measured: Vec<bool>,
     /// Ground truth normalised to [-1, 1]; NaN where invalid or outside the range.
     depth_gt: Vec<f32>,
     class: Vec<u8>,
@@ -50,6 +53,8 @@ pub struct TrainingSet {
     /// uniformly from the frame's; frames without any fall back to a uniform crop). 0 is the
     /// paper's uniform random crop; with small crops most would otherwise hold no such object.
     pub object_crops: f32,
+    /// What the third channel of the sensor-depth image holds (the model's `depth_input`).
+    pub depth_input: DepthInput,
 }
 
 /// A crop size for the UNet: multiples of 64 px (candle's nearest-upsampling backward needs
@@ -138,6 +143,7 @@ impl TrainingSet {
                 non_lambertian,
                 rgb: s.rgb,
                 depth_in: filled.iter().map(|&d| normalise(d, range)).collect(),
+                measured: measured_pixels(&raw),
                 depth_gt: s
                     .gt_depth_m
                     .iter()
@@ -164,6 +170,7 @@ impl TrainingSet {
             object_weight: 1.0,
             semantic_object_weight: None,
             object_crops: 0.0,
+            depth_input: DepthInput::Replicated,
         })
     }
 
@@ -223,9 +230,11 @@ impl TrainingSet {
                     if class >= FIRST_NON_LAMBERTIAN_CLASS {
                         non_lambertian[b * px + dst] = 1.0;
                     }
+                    let d = f.depth_in[src];
+                    let depth_channels = [d, d, self.depth_input.third_channel(f.measured[src], d)];
                     for c in 0..3 {
                         rgb[(b * 3 + c) * px + dst] = f.rgb[3 * src + c] as f32 / 255.0 * 2.0 - 1.0;
-                        depth_in[(b * 3 + c) * px + dst] = f.depth_in[src];
+                        depth_in[(b * 3 + c) * px + dst] = depth_channels[c];
                         sem[(b * 3 + c) * px + dst] = colour[c];
                     }
                     let g = f.depth_gt[src];
@@ -400,6 +409,37 @@ mod tests {
         assert!(object_mask.iter().any(|&m| m > 0.0));
     }
 
+    #[test]
+    fn the_validity_channel_marks_the_filled_holes_of_the_same_crops() {
+        let (_dir, mut set) = tiny_set();
+        let draw = |set: &TrainingSet| {
+            let b = set
+                .batch(&mut Rng::new(5), 2, (64, 64), &Device::Cpu)
+                .unwrap();
+            values(&b.depth_in)
+        };
+        let replicated = draw(&set);
+        set.depth_input = DepthInput::ValidityChannel;
+        let marked = draw(&set);
+        let px = 64 * 64;
+        let (mut holes, mut measured) = (0, 0);
+        for b in 0..2 {
+            let channel = |v: &[f32], c: usize| v[(b * 3 + c) * px..(b * 3 + c + 1) * px].to_vec();
+            assert_eq!(channel(&marked, 0), channel(&replicated, 0));
+            assert_eq!(channel(&marked, 1), channel(&replicated, 0));
+            assert_eq!(channel(&replicated, 2), channel(&replicated, 0));
+            for v in channel(&marked, 2) {
+                assert!(v == 1.0 || v == -1.0, "validity {v}");
+                holes += usize::from(v < 0.0);
+                measured += usize::from(v > 0.0);
+            }
+        }
+        assert!(
+            holes > 0 && measured > 0,
+            "{holes} holes, {measured} measured"
+        );
+    }
+
     /// Transparent and specular pixels (palette green, yellow) in each crop of a batch.
     fn non_lambertian_per_crop(set: &TrainingSet, seed: u64) -> Vec<usize> {
         let mut rng = Rng::new(seed);
@@ -428,6 +468,7 @@ mod tests {
             let frame = Frame {
                 rgb: Vec::new(),
                 depth_in: Vec::new(),
+                measured: Vec::new(),
                 depth_gt: Vec::new(),
                 class: Vec::new(),
                 non_lambertian: vec![(py * w + px) as u32],

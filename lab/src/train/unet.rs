@@ -295,6 +295,7 @@ pub fn train_unet(cfg: &LoopConfig, unet: &UNetConfig) -> Result<PathBuf, LabErr
     data.object_weight = unet.object_weight;
     data.semantic_object_weight = unet.semantic_object_weight;
     data.object_crops = unet.object_crops;
+    data.depth_input = trainer.model.config.depth_input;
     pb.finish_and_clear();
     check_crop(cfg.crop, (data.width, data.height)).map_err(LabError::Options)?;
     let vars = named_vars(&trainer.varmap)?;

@@ -116,6 +116,7 @@ pub fn run(a: ModelArgs) -> Result<()> {
         height: a.height,
         rgb: &rgb,
         depth_m: &depth,
+        measured: None,
         range_m: FRAME_RANGE_M,
     };
     for &b in &batches {
