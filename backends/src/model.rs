@@ -277,11 +277,19 @@ mod tests {
     };
 
     /// The network's own depth for a frame whose every 7th pixel is a hole, once with the
-    /// holes missing and once with them already holding the fill's depth.
-    fn with_and_without_holes(model: Option<std::path::PathBuf>) -> (Vec<f32>, Vec<f32>) {
+    /// holes missing and once with them already holding the fill's depth, from the embedded
+    /// weights with `depth_input` set to `layout`.
+    fn with_and_without_holes(layout: &str) -> (Vec<f32>, Vec<f32>) {
+        let dir = tempfile::tempdir().unwrap();
+        embedded::export(dir.path()).unwrap();
+        let path = dir.path().join("didsee.json");
+        let mut config: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        config["depth_input"] = layout.into();
+        std::fs::write(&path, config.to_string()).unwrap();
         let mut backend = ModelBackend::load(&BackendSpec {
             name: "didsee".into(),
-            model,
+            model: Some(dir.path().to_path_buf()),
             ..Default::default()
         })
         .unwrap();
@@ -317,16 +325,9 @@ mod tests {
 
     #[test]
     fn the_network_sees_the_holes_only_through_a_validity_channel() {
-        let (holes, filled) = with_and_without_holes(None);
+        let (holes, filled) = with_and_without_holes("replicated");
         assert_eq!(holes, filled, "replicated depth: the fill hides the holes");
-
-        let dir = tempfile::tempdir().unwrap();
-        embedded::export(dir.path()).unwrap();
-        let path = dir.path().join("didsee.json");
-        let config = std::fs::read_to_string(&path).unwrap();
-        let marked = config.replacen('{', r#"{"depth_input": "validity_channel","#, 1);
-        std::fs::write(&path, marked).unwrap();
-        let (holes, filled) = with_and_without_holes(Some(dir.path().to_path_buf()));
+        let (holes, filled) = with_and_without_holes("validity_channel");
         let moved = holes.iter().zip(&filled).filter(|(a, b)| a != b).count();
         assert!(
             moved > holes.len() / 2,
