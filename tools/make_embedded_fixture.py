@@ -2,7 +2,8 @@
 
 Loads the embedded model folder exactly as a diffusers user would (UNet2DConditionModel,
 AutoencoderKL and DDIMScheduler via from_pretrained, nothing forced), runs one DidSee
-request on a fixed 96x64 frame, with the folder's context border (one DDIM step at the
+request on a fixed 96x64 frame, with the folder's context border and depth-image layout
+(`depth_input`: the left half of the box counts as holes the fill made up; one DDIM step at the
 scheduler's own first timestep, x0 from
 `scheduler.step(...).pred_original_sample`) and writes
 tests/fixtures/reference/embedded_pipeline.safetensors (the frame and the predicted depth).
@@ -49,7 +50,8 @@ def frame():
     rgb = torch.stack([r, g, b], dim=-1).round().to(torch.uint8)
     depth = 0.4 + 1.0 * (H - 1 - v) / (H - 1)
     depth = torch.where(box, torch.full_like(depth, 0.75), depth)
-    return rgb, depth
+    measured = ~(box & (u < 46))
+    return rgb, depth, measured
 
 
 def main():
@@ -70,10 +72,15 @@ def main():
     sf = vae.config.scaling_factor
     dmin, dmax = cfg["default_range_m"]
 
-    rgb, depth = frame()
+    rgb, depth, measured = frame()
     x = rgb.float().div(255.0).mul(2.0).sub(1.0).permute(2, 0, 1).unsqueeze(0)
     dn = (2.0 * (depth.clamp(dmin, dmax) - dmin) / (dmax - dmin) - 1.0)
     dn = dn.reshape(1, 1, H, W).repeat(1, 3, 1, 1)
+    layout = cfg.get("depth_input", "replicated")
+    if layout == "validity_channel":
+        dn[0, 2] = torch.where(measured, 1.0, -1.0)
+    else:
+        assert layout == "replicated", layout
     sched.set_timesteps(1)
     t = sched.timesteps[0]
     with torch.no_grad():
@@ -94,6 +101,7 @@ def main():
     save_file({
         "rgb": rgb.float().contiguous(),
         "depth_m": depth.contiguous(),
+        "measured": measured.float().contiguous(),
         "range_m": torch.tensor([dmin, dmax]),
         "pred_depth_m": pred.contiguous(),
     }, OUT)

@@ -589,7 +589,8 @@ fn a_scheduler_without_clip_sample_clamps_x0_as_diffusers_does() {
 
 /// diffusers with no overrides (`tools/make_embedded_fixture.py`: the folder read by
 /// `from_pretrained`, x0 from `DDIMScheduler.step`) gives the embedded model's depth to within
-/// 1e-4 of the depth range: the folder's scheduler config says what this loader does.
+/// 1e-4 of the depth range: the folder's scheduler config says what this loader does, and the
+/// depth image is laid out as the folder's `depth_input` says (the frame has holes).
 #[test]
 fn diffusers_reads_the_embedded_folder_as_this_loader_does() {
     let r = reference("embedded_pipeline.safetensors");
@@ -603,14 +604,27 @@ fn diffusers_reads_the_embedded_folder_as_this_loader_does() {
     let rgb = rgb_u8(&r["rgb"]);
     let depth: Vec<f32> = r["depth_m"].flatten_all().unwrap().to_vec1().unwrap();
     let range: Vec<f32> = r["range_m"].to_vec1().unwrap();
+    let measured: Vec<bool> = r["measured"]
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+        .iter()
+        .map(|&m| m > 0.5)
+        .collect();
+    assert!(measured.iter().any(|&m| !m), "the frame has holes");
     let input = FrameInput {
         range_m: [range[0], range[1]],
+        measured: Some(&measured),
         ..frame(w, h, &rgb, &depth)
     };
     let (out, _) = model.predict(&[input], false).unwrap();
     let pred = Tensor::from_vec(out[0].depth_m.clone(), (h, w), &Device::Cpu).unwrap();
     let e = max_abs_diff(&pred, &r["pred_depth_m"]);
     let span = range[1] - range[0];
-    eprintln!("embedded model {w}x{h}: max abs depth difference to diffusers {e:e} m");
+    eprintln!(
+        "embedded model ({:?} depth input) {w}x{h}: max abs depth difference to diffusers {e:e} m",
+        model.config.depth_input
+    );
     assert!(e <= 1e-4 * span, "{e} m > 1e-4 x {span} m");
 }
