@@ -110,10 +110,14 @@ pub fn model_input_depth(
     depth_m
 }
 
-/// Which pixels of a raw map (NaN = missing) the sensor measured: those that
-/// [`model_input_depth`] leaves as they are. The `validity_channel` depth input carries this.
-pub fn measured_pixels(raw_m: &[f32]) -> Vec<bool> {
-    raw_m.iter().map(|d| d.is_finite()).collect()
+/// Which pixels of a raw map (NaN = missing) the sensor measured inside `range`: what the
+/// `validity_channel` depth input carries. Training marks the same pixels (it drops depth
+/// outside the model's range before filling), so a reading beyond the range counts as a hole.
+pub fn measured_pixels(raw_m: &[f32], range: DepthRange) -> Vec<bool> {
+    raw_m
+        .iter()
+        .map(|&d| d >= range.min_m && d <= range.max_m)
+        .collect()
 }
 
 /// The range `auto` normalises with: the model's own training range when the frame's valid
@@ -170,7 +174,7 @@ impl ModelBackend {
         Prepared {
             rgb,
             depth_m,
-            measured: measured_pixels(input.depth_m),
+            measured: measured_pixels(input.depth_m, range),
             range,
         }
     }
@@ -321,6 +325,15 @@ mod tests {
             out.depth_m
         };
         (run(&raw), run(&filled))
+    }
+
+    #[test]
+    fn depth_outside_the_range_counts_as_a_hole_as_in_training() {
+        let raw = [f32::NAN, 0.2, 0.3, 1.0, 1.5, 1.6, f32::INFINITY];
+        assert_eq!(
+            measured_pixels(&raw, TRAINED),
+            [false, false, true, true, true, false, false]
+        );
     }
 
     #[test]

@@ -600,7 +600,7 @@ pub enum DepthInput {
     /// Filled depth in the first two channels; the third is +1 where the sensor measured the
     /// depth and -1 where the fill invented it. Filling with the nearest valid depth paints a
     /// transparent object's holes with the table behind it, so without this channel the
-    /// network cannot see where the sensor failed, which is the best cue for glass and metal.
+    /// network cannot see where the sensor failed, and that is where glass and metal are.
     ValidityChannel,
 }
 

@@ -143,7 +143,7 @@ impl TrainingSet {
                 non_lambertian,
                 rgb: s.rgb,
                 depth_in: filled.iter().map(|&d| normalise(d, range)).collect(),
-                measured: measured_pixels(&raw),
+                measured: measured_pixels(&raw, range),
                 depth_gt: s
                     .gt_depth_m
                     .iter()
