@@ -673,27 +673,30 @@ pub(crate) fn sum8(xs: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>()
 }
 
-/// `o = silu(a * x + b)` in AVX2 registers: the vectorised loop over the scalar [`exp`]
-/// kept its separate products and sums.
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-fn affine_silu_v3(simd: V3, o: &mut [f32], x: &[f32], a: f32, b: f32) {
-    let (av, bv, one) = (
-        simd.splat_f32x8(a),
-        simd.splat_f32x8(b),
-        simd.splat_f32x8(1.0),
-    );
-    let (o8, o_rest) = o.as_chunks_mut::<8>();
-    let (x8, x_rest) = x.as_chunks::<8>();
-    for (y, &v) in o8.iter_mut().zip(x8) {
-        let t = simd.mul_add_f32x8(av, pulp::cast(v), bv);
-        let e = exp_f32x8(simd, simd.sub_f32x8(simd.splat_f32x8(0.0), t));
-        *y = pulp::cast(simd.div_f32x8(t, simd.add_f32x8(one, e)));
+/// `o = silu(a * x + b)` over the whole 8-lane vectors of `x` in AVX2 registers, where the
+/// CPU has them (the vectorised loop over the scalar [`exp`] kept its separate products and
+/// sums); returns how many values it wrote (the rest are the caller's).
+fn affine_silu_simd(o: &mut [f32], x: &[f32], a: f32, b: f32) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(simd) = V3::try_new() {
+        return simd.vectorize(|| {
+            let (av, bv, one) = (
+                simd.splat_f32x8(a),
+                simd.splat_f32x8(b),
+                simd.splat_f32x8(1.0),
+            );
+            let (o8, _) = o.as_chunks_mut::<8>();
+            let (x8, _) = x.as_chunks::<8>();
+            for (y, &v) in o8.iter_mut().zip(x8) {
+                let t = simd.mul_add_f32x8(av, pulp::cast(v), bv);
+                let e = exp_f32x8(simd, simd.sub_f32x8(simd.splat_f32x8(0.0), t));
+                *y = pulp::cast(simd.div_f32x8(t, simd.add_f32x8(one, e)));
+            }
+            o8.len() * 8
+        });
     }
-    for (y, &v) in o_rest.iter_mut().zip(x_rest) {
-        let t = a * v + b;
-        *y = t / (1.0 + exp(-t));
-    }
+    let _ = (o, x, a, b);
+    0
 }
 
 /// Mean and 1/sqrt(variance + eps) of one (sample, group) block, with f64 sums. Eight
@@ -766,7 +769,7 @@ struct GroupAffine<'a> {
 /// One (sample, group) of [`group_norm`]: its statistics, then every channel's output.
 /// Compiled for AVX-512 and AVX2 as well as the baseline and picked at run time. Without
 /// SiLU every version does the same operations in the same order (no fused multiply-add),
-/// so the results are equal; with SiLU, where the CPU has AVX2, [`affine_silu_v3`] uses the
+/// so the results are equal; with SiLU, where the CPU has AVX2, [`affine_silu_simd`] uses the
 /// vector exp and fused multiply-adds (within a few ulp of the scalar loop).
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2"))]
 fn normalise_group(p: &GroupAffine, o: &mut [f32], xs: &[f32]) {
@@ -775,15 +778,13 @@ fn normalise_group(p: &GroupAffine, o: &mut [f32], xs: &[f32]) {
         let a = (rstd * w as f64) as f32;
         let b = (bias as f64 - mean * rstd * w as f64) as f32;
         let range = c * p.spatial..(c + 1) * p.spatial;
-        #[cfg(target_arch = "x86_64")]
-        if p.silu {
-            if let Some(simd) = V3::try_new() {
-                let (o, x) = (&mut o[range.clone()], &xs[range]);
-                simd.vectorize(|| affine_silu_v3(simd, o, x, a, b));
-                continue;
-            }
-        }
-        let pairs = o[range.clone()].iter_mut().zip(&xs[range]);
+        let (o, x) = (&mut o[range.clone()], &xs[range]);
+        let done = if p.silu {
+            affine_silu_simd(o, x, a, b)
+        } else {
+            0
+        };
+        let pairs = o[done..].iter_mut().zip(&x[done..]);
         // Two loops, not a branch per element, so each one vectorises.
         if p.silu {
             for (y, &v) in pairs {
