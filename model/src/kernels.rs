@@ -4,7 +4,7 @@
 //! channels and full image resolution, and its GroupNorm makes five passes over memory. The
 //! embedded model's VAE spends almost all its time in exactly those layers, so they get direct
 //! kernels here; with AVX2 register tiles (picked at run time) the direct convolution also
-//! beats im2col + gemm on the UNet's layers while their rows fit in the cache. They are
+//! beats im2col + gemm on the UNet's layers and on SD2's full-resolution ones. They are
 //! forward-only: [`crate::layers`] uses them when no gradient is being recorded and falls
 //! back to candle's differentiable ops otherwise.
 
@@ -129,9 +129,10 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
         .map(Some)
         .collect();
     let mut tasks = Vec::with_capacity(s.batch * blocks * row_blocks);
+    // Neighbouring tasks read the same input rows: the channel blocks of one row block.
     for b in 0..s.batch {
-        for cb in 0..blocks {
-            for rb in 0..row_blocks {
+        for rb in 0..row_blocks {
+            for cb in 0..blocks {
                 let lanes: Vec<&mut [f32]> = (cb * co_block..((cb + 1) * co_block).min(s.cout))
                     .filter_map(|co| pieces[(b * s.cout + co) * row_blocks + rb].take())
                     .collect();
@@ -142,6 +143,7 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> 
     let plan = ConvPlan {
         s,
         tile,
+        ci_chunk: tile.map_or(s.cin, |_| input_channel_chunk(s, wp)).max(1),
         xp: &xp,
         wb: &wb,
         bias,
@@ -162,6 +164,8 @@ struct ConvPlan<'a> {
     /// The AVX2 tile, if one runs this convolution; else the portable [`CO_BLOCK`] x
     /// [`X_BLOCK`] one.
     tile: Option<SimdTile>,
+    /// Input channels an AVX2 tile sums before it moves on to the next output row.
+    ci_chunk: usize,
     /// The zero-padded input.
     xp: &'a [f32],
     /// The weights as `[co_block][ci][ky][kx][co_block]`, `co_block` the tile's channels.
@@ -194,19 +198,41 @@ impl ConvPlan<'_> {
 fn conv_tile<'a>(p: &ConvPlan<'a>, b: usize, cb: usize, rb: usize, lanes: &mut [&mut [f32]]) {
     #[cfg(target_arch = "x86_64")]
     if let (Some(tile), Some(simd)) = (p.tile, V3::try_new()) {
-        let wide = tile == WIDE_TILE;
-        return match (wide, p.s.kernel, p.s.stride) {
-            (true, 1, _) => {
-                simd.vectorize(|| conv_tile_v3::<6, 2, 1, 1>(simd, p, b, cb, rb, lanes))
+        // The channels this block really has: a last block of 1-4 runs a smaller tile.
+        let used = lanes.len();
+        return match (tile == WIDE_TILE, p.s.kernel, p.s.stride, used) {
+            (true, 1, _, ..=2) => {
+                simd.vectorize(|| conv_tile_v3::<6, 2, 2, 1, 1>(simd, p, b, cb, rb, lanes))
             }
-            (true, _, 1) => {
-                simd.vectorize(|| conv_tile_v3::<6, 2, 3, 1>(simd, p, b, cb, rb, lanes))
+            (true, 1, _, ..=4) => {
+                simd.vectorize(|| conv_tile_v3::<6, 4, 2, 1, 1>(simd, p, b, cb, rb, lanes))
             }
-            (true, _, _) => {
-                simd.vectorize(|| conv_tile_v3::<6, 2, 3, 2>(simd, p, b, cb, rb, lanes))
+            (true, 1, _, _) => {
+                simd.vectorize(|| conv_tile_v3::<6, 6, 2, 1, 1>(simd, p, b, cb, rb, lanes))
             }
-            (false, _, _) => {
-                simd.vectorize(|| conv_tile_v3::<4, 2, 3, 1>(simd, p, b, cb, rb, lanes))
+            (true, _, 1, ..=2) => {
+                simd.vectorize(|| conv_tile_v3::<6, 2, 2, 3, 1>(simd, p, b, cb, rb, lanes))
+            }
+            (true, _, 1, ..=4) => {
+                simd.vectorize(|| conv_tile_v3::<6, 4, 2, 3, 1>(simd, p, b, cb, rb, lanes))
+            }
+            (true, _, 1, _) => {
+                simd.vectorize(|| conv_tile_v3::<6, 6, 2, 3, 1>(simd, p, b, cb, rb, lanes))
+            }
+            (true, _, _, ..=2) => {
+                simd.vectorize(|| conv_tile_v3::<6, 2, 2, 3, 2>(simd, p, b, cb, rb, lanes))
+            }
+            (true, _, _, ..=4) => {
+                simd.vectorize(|| conv_tile_v3::<6, 4, 2, 3, 2>(simd, p, b, cb, rb, lanes))
+            }
+            (true, _, _, _) => {
+                simd.vectorize(|| conv_tile_v3::<6, 6, 2, 3, 2>(simd, p, b, cb, rb, lanes))
+            }
+            (false, _, _, ..=2) => {
+                simd.vectorize(|| conv_tile_v3::<4, 2, 2, 3, 1>(simd, p, b, cb, rb, lanes))
+            }
+            (false, _, _, _) => {
+                simd.vectorize(|| conv_tile_v3::<4, 4, 2, 3, 1>(simd, p, b, cb, rb, lanes))
             }
         };
     }
@@ -299,19 +325,44 @@ const NARROW_TILE: SimdTile = SimdTile {
     vectors: 2,
 };
 
-/// Bytes that one output row of the wide tile reads, at most: three padded input rows of
-/// every input channel and one channel block's weights. Past this the rows fall out of a
-/// 512 KiB L2 cache between tiles and im2col + gemm, which blocks for the cache, was faster
-/// (SD2-size layers: 128 channels at 320 columns, 640 at 22; docs/measurements.md).
-const WIDE_TILE_BYTES: usize = 256 << 10;
+/// Bytes that one chunk of input channels ([`input_channel_chunk`]) of an AVX2 tile reads
+/// for one output row, at most: K padded input rows of each channel of the chunk and their
+/// weights, to stay in a 512 KiB L2 cache from one output row to the next.
+const TILE_CHUNK_BYTES: usize = 256 << 10;
+/// Input channels per chunk at most, so that one register tile's weights (6 x 9 per
+/// channel) and input rows (two cache lines each) come close to fitting a 32 KiB L1 cache:
+/// 512 channels at 80 columns ran 1.3x faster in chunks of 64 than in the L2's chunks of
+/// 200 (docs/measurements.md).
+const TILE_CHUNK_CHANNELS: usize = 64;
+
+/// How many input channels an AVX2 tile of `s` sums per pass over its output rows, on
+/// padded rows of `wp` values.
+fn input_channel_chunk(s: ConvShape, wp: usize) -> usize {
+    channels_in_cache(s, wp).clamp(1, TILE_CHUNK_CHANNELS.min(s.cin.max(1)))
+}
+
+/// How many input channels' K padded rows of `wp` values (and their weights for one
+/// channel block) fit [`TILE_CHUNK_BYTES`].
+fn channels_in_cache(s: ConvShape, wp: usize) -> usize {
+    let per_channel = (s.kernel * wp + s.kernel * s.kernel * WIDE_TILE.channels) * 4;
+    TILE_CHUNK_BYTES / per_channel.max(1)
+}
+
+/// Output columns from which the wide tile runs a layer whose input rows of all channels do
+/// not fit [`TILE_CHUNK_BYTES`] (it then sums them in chunks): SD2's autoencoder at full
+/// resolution, where it ran 1.1-1.5x faster than im2col + gemm. On narrower planes of many
+/// channels it reads a channel block's weights again for every few columns, and im2col +
+/// gemm, which blocks for the caches, was faster: 1.1x at 512 channels x 80 columns, 2x at
+/// 640 x 20, 4x at 1280 x 10 (docs/measurements.md).
+const WIDE_TILE_MIN_CHUNKED_COLUMNS: usize = 256;
 
 /// The AVX2 tile [`conv2d`] runs `s` in, if any, where the CPU has AVX2 + FMA: the narrow
 /// tile for 3x3 kernels at stride 1 up to 8 output channels; the wide one above, for 3x3
-/// kernels at stride 1 or 2 and unpadded 1x1 ones, with a working set within
-/// [`WIDE_TILE_BYTES`].
+/// kernels at stride 1 or 2 and unpadded 1x1 ones, where every input channel's rows fit
+/// the cache or the rows are long ([`WIDE_TILE_MIN_CHUNKED_COLUMNS`]).
 fn simd_tile(s: ConvShape) -> Option<SimdTile> {
     let wp = s.width.div_ceil(8) * 8 + 2;
-    let bytes = (3 * s.cin * wp + s.cin * 9 * WIDE_TILE.channels) * std::mem::size_of::<f32>();
+    let fits = channels_in_cache(s, wp) >= s.cin;
     #[cfg(target_arch = "x86_64")]
     if V3::try_new().is_some() {
         let three = s.kernel == 3 && s.stride <= 2;
@@ -320,11 +371,12 @@ fn simd_tile(s: ConvShape) -> Option<SimdTile> {
         if s.cout <= 8 {
             return (s.kernel == 3 && s.stride == 1).then_some(NARROW_TILE);
         }
-        if (three || pointwise) && bytes <= WIDE_TILE_BYTES {
+        let (_, wo) = s.out_size();
+        if (three || pointwise) && (fits || wo >= WIDE_TILE_MIN_CHUNKED_COLUMNS) {
             return Some(WIDE_TILE);
         }
     }
-    let _ = bytes;
+    let _ = fits;
     None
 }
 
@@ -334,12 +386,23 @@ pub fn has_wide_tile(s: ConvShape) -> bool {
     simd_tile(s) == Some(WIDE_TILE)
 }
 
-/// [`conv_tile_with`] in AVX2 registers: `CO` channels x `XV` vectors of columns, a `K` x
-/// `K` kernel (3, or 1 at stride 1) at stride `STRIDE` (1 or 2). The taps of one input row
-/// are unrolled (a loop of three kept the accumulators in memory between rows).
+/// [`conv_tile_with`] in AVX2 registers: blocks of `CO` channels (the weights' layout), of
+/// which this task's block holds `CU` or fewer (a last block of 1-4 channels runs with
+/// `CU` = 2 or 4 instead of computing zeros), x `XV` vectors of columns, a `K` x `K` kernel
+/// (3, or 1 at stride 1) at stride `STRIDE` (1 or 2). The taps of one input row are unrolled
+/// (a loop of three kept the accumulators in memory between rows). The input channels run
+/// in chunks of [`ConvPlan::ci_chunk`], all rows of the task per chunk, the partial sums
+/// kept in the output: the three input rows of a chunk stay in the L2 cache from one output
+/// row to the next, which those of every channel of an SD2-size layer do not.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-fn conv_tile_v3<const CO: usize, const XV: usize, const K: usize, const STRIDE: usize>(
+fn conv_tile_v3<
+    const CO: usize,
+    const CU: usize,
+    const XV: usize,
+    const K: usize,
+    const STRIDE: usize,
+>(
     simd: V3,
     p: &ConvPlan,
     b: usize,
@@ -348,58 +411,129 @@ fn conv_tile_v3<const CO: usize, const XV: usize, const K: usize, const STRIDE: 
     lanes: &mut [&mut [f32]],
 ) {
     let xb = 8 * XV;
-    let (s, xp, wb) = (p.s, p.xp, p.wb);
-    let (ho, wo, hp, wp) = (p.ho, p.wo, p.hp, p.wp);
-    let (y0, y1) = (rb * ROW_BLOCK, ((rb + 1) * ROW_BLOCK).min(ho));
-    let w_blk = &wb[cb * s.cin * K * K * CO..(cb + 1) * s.cin * K * K * CO];
-    let init: [f32; CO] = p.block_bias(cb);
-    let x_b = &xp[b * s.cin * hp * wp..(b + 1) * s.cin * hp * wp];
-    for oy in y0..y1 {
-        for x0 in (0..wo).step_by(xb) {
-            let mut acc = [[simd.splat_f32x8(0.0); XV]; CO];
-            for (a, &v) in acc.iter_mut().zip(&init) {
-                *a = [simd.splat_f32x8(v); XV];
-            }
-            // One input row (ci, ky) and its K taps' weights at a time.
-            let rows =
-                (0..s.cin).flat_map(|ci| (0..K).map(move |ky| (ci * hp + oy * STRIDE + ky) * wp));
-            for (at, w) in rows.zip(w_blk.chunks_exact(K * CO)) {
-                // At stride 1 the taps read the row at x0, x0 + 1, x0 + 2; at stride 2 the
-                // row holds its even columns, then its odd ones ([`split_phases`]): the
-                // taps read the even half at x0 and x0 + 1, the odd half at x0.
-                let main = &x_b[at + x0..at + x0 + K - 1 + xb];
-                let odd = if STRIDE == 1 {
-                    main
-                } else {
-                    let odd = at + odd_columns_start(wp) + x0;
-                    &x_b[odd..odd + xb]
-                };
-                for kx in 0..K {
-                    let piece = match (STRIDE, kx) {
-                        (1, _) => &main[kx..kx + xb],
-                        (_, 1) => &odd[..xb],
-                        _ => &main[kx / 2..kx / 2 + xb],
+    let (s, wo) = (p.s, p.wo);
+    let (y0, y1) = (rb * ROW_BLOCK, ((rb + 1) * ROW_BLOCK).min(p.ho));
+    let bias: [f32; CO] = p.block_bias(cb);
+    for ci0 in (0..s.cin).step_by(p.ci_chunk) {
+        let chunk = ci0..(ci0 + p.ci_chunk).min(s.cin);
+        for oy in y0..y1 {
+            let at = (oy - y0) * wo;
+            let mut x0 = 0;
+            while x0 < wo {
+                // A last piece of a row of at most 8 columns takes one vector, not two.
+                if XV == 2 && wo - x0 <= 8 {
+                    let t = TileAt {
+                        ci: chunk.clone(),
+                        b,
+                        cb,
+                        oy,
+                        x0,
+                        at: at + x0,
                     };
-                    let (xs, _) = piece.as_chunks::<8>();
-                    let xv: [f32x8; XV] = std::array::from_fn(|v| pulp::cast(xs[v]));
-                    for (a, &wv) in acc.iter_mut().zip(&w[kx * CO..(kx + 1) * CO]) {
-                        let wv = simd.splat_f32x8(wv);
-                        for (a, &x) in a.iter_mut().zip(&xv) {
-                            *a = simd.mul_add_f32x8(wv, x, *a);
-                        }
+                    tile_v3::<CO, CU, 1, K, STRIDE>(simd, p, &t, &bias, lanes);
+                } else {
+                    let t = TileAt {
+                        ci: chunk.clone(),
+                        b,
+                        cb,
+                        oy,
+                        x0,
+                        at: at + x0,
+                    };
+                    tile_v3::<CO, CU, XV, K, STRIDE>(simd, p, &t, &bias, lanes);
+                }
+                x0 += xb;
+            }
+        }
+    }
+}
+
+/// Where one register tile of [`conv_tile_v3`] lies: input channels `ci` of sample `b`,
+/// channel block `cb`, output row `oy` from column `x0`, written at `at` in each lane.
+#[cfg(target_arch = "x86_64")]
+struct TileAt {
+    ci: std::ops::Range<usize>,
+    b: usize,
+    cb: usize,
+    oy: usize,
+    x0: usize,
+    at: usize,
+}
+
+/// One register tile of [`conv_tile_v3`]: starts from the bias (first chunk of input
+/// channels) or from the partial sums in `lanes`, and stores its sums back.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn tile_v3<
+    const CO: usize,
+    const CU: usize,
+    const XV: usize,
+    const K: usize,
+    const STRIDE: usize,
+>(
+    simd: V3,
+    p: &ConvPlan,
+    t: &TileAt,
+    bias: &[f32; CO],
+    lanes: &mut [&mut [f32]],
+) {
+    let xb = 8 * XV;
+    let (s, hp, wp) = (p.s, p.hp, p.wp);
+    let n = xb.min(p.wo - t.x0);
+    let mut acc = [[simd.splat_f32x8(0.0); XV]; CU];
+    if t.ci.start == 0 {
+        for (a, &v) in acc.iter_mut().zip(bias) {
+            *a = [simd.splat_f32x8(v); XV];
+        }
+    } else {
+        for (a, src) in acc.iter_mut().zip(lanes.iter()) {
+            let mut tile = [[0f32; 8]; XV];
+            tile.as_flattened_mut()[..n].copy_from_slice(&src[t.at..t.at + n]);
+            *a = std::array::from_fn(|v| pulp::cast(tile[v]));
+        }
+    }
+    let x_b = &p.xp[t.b * s.cin * hp * wp..(t.b + 1) * s.cin * hp * wp];
+    let w_blk = &p.wb[t.cb * s.cin * K * K * CO..(t.cb + 1) * s.cin * K * K * CO];
+    let (oy, x0) = (t.oy, t.x0);
+    // One input row (ci, ky) and its K taps' weights at a time. Plain index loops: an
+    // iterator chain here was left as a call, across which the accumulators were spilled.
+    for ci in t.ci.clone() {
+        for ky in 0..K {
+            let at = (ci * hp + oy * STRIDE + ky) * wp;
+            let w = &w_blk[(ci * K + ky) * K * CO..(ci * K + ky + 1) * K * CO];
+            // At stride 1 the taps read the row at x0, x0 + 1, x0 + 2; at stride 2 the row
+            // holds its even columns, then its odd ones ([`split_phases`]): the taps read
+            // the even half at x0 and x0 + 1, the odd half at x0.
+            let main = &x_b[at + x0..at + x0 + K - 1 + xb];
+            let odd = if STRIDE == 1 {
+                main
+            } else {
+                let odd = at + odd_columns_start(wp) + x0;
+                &x_b[odd..odd + xb]
+            };
+            for kx in 0..K {
+                let piece = match (STRIDE, kx) {
+                    (1, _) => &main[kx..kx + xb],
+                    (_, 1) => &odd[..xb],
+                    _ => &main[kx / 2..kx / 2 + xb],
+                };
+                let (xs, _) = piece.as_chunks::<8>();
+                let xv: [f32x8; XV] = std::array::from_fn(|v| pulp::cast(xs[v]));
+                for (a, &wv) in acc.iter_mut().zip(&w[kx * CO..kx * CO + CU]) {
+                    let wv = simd.splat_f32x8(wv);
+                    for (a, &x) in a.iter_mut().zip(&xv) {
+                        *a = simd.mul_add_f32x8(wv, x, *a);
                     }
                 }
             }
-            let n = xb.min(wo - x0);
-            let at = (oy - y0) * wo + x0;
-            for (dst, a) in lanes.iter_mut().zip(&acc) {
-                let mut tile = [[0f32; 8]; XV];
-                for (t, &v) in tile.iter_mut().zip(a) {
-                    *t = pulp::cast(v);
-                }
-                dst[at..at + n].copy_from_slice(&tile.as_flattened()[..n]);
-            }
         }
+    }
+    for (dst, a) in lanes.iter_mut().zip(&acc) {
+        let mut tile = [[0f32; 8]; XV];
+        for (t, &v) in tile.iter_mut().zip(a) {
+            *t = pulp::cast(v);
+        }
+        dst[t.at..t.at + n].copy_from_slice(&tile.as_flattened()[..n]);
     }
 }
 
@@ -993,6 +1127,88 @@ pub fn group_norm_backward(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The convolution as its definition, in f64.
+    fn reference_conv(x: &[f32], w: &[f32], bias: &[f32], s: ConvShape) -> Vec<f32> {
+        let (ho, wo) = s.out_size();
+        let mut out = vec![0f32; s.batch * s.cout * ho * wo];
+        for b in 0..s.batch {
+            for co in 0..s.cout {
+                for oy in 0..ho {
+                    for ox in 0..wo {
+                        let mut sum = f64::from(bias[co]);
+                        for ci in 0..s.cin {
+                            for ky in 0..s.kernel {
+                                for kx in 0..s.kernel {
+                                    let iy = (oy * s.stride + ky) as isize - s.padding as isize;
+                                    let ix = (ox * s.stride + kx) as isize - s.padding as isize;
+                                    if iy < 0 || ix < 0 {
+                                        continue;
+                                    }
+                                    let (iy, ix) = (iy as usize, ix as usize);
+                                    if iy >= s.height || ix >= s.width {
+                                        continue;
+                                    }
+                                    let xv = x[((b * s.cin + ci) * s.height + iy) * s.width + ix];
+                                    let wv = w[((co * s.cin + ci) * s.kernel + ky) * s.kernel + kx];
+                                    sum += f64::from(xv) * f64::from(wv);
+                                }
+                            }
+                        }
+                        out[((b * s.cout + co) * ho + oy) * wo + ox] = sum as f32;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Rows too long for every input channel's rows to stay in the cache: the AVX2 tiles sum
+    /// the input channels in chunks, keeping the partial sums in the output. Output blocks of
+    /// 6 + 6 + 4 and 6 + 3 channels (the smaller last-block tiles), rows ending at most 8
+    /// columns past a whole tile (the one-vector tile).
+    #[test]
+    fn convolution_in_input_channel_chunks_matches_its_definition() {
+        let values = |n: usize, seed: usize| -> Vec<f32> {
+            (0..n)
+                .map(|i| (((i * 7919 + seed * 104_729) % 2001) as f32 / 1000.0) - 1.0)
+                .collect()
+        };
+        for (cin, cout, h, w, kernel, stride, padding) in [
+            (50, 16, 3, 990, 3, 1, 1),
+            (50, 9, 4, 1001, 3, 2, 1),
+            (50, 16, 2, 1990, 1, 1, 0),
+            (12, 16, 5, 21, 3, 1, 1),
+        ] {
+            let s = ConvShape {
+                batch: 2,
+                cin,
+                cout,
+                height: h,
+                width: w,
+                kernel,
+                stride,
+                padding,
+            };
+            if w > 900 {
+                assert!(
+                    input_channel_chunk(s, w + 2 * padding) < cin,
+                    "{s:?} is not chunked"
+                );
+            }
+            let x = values(s.batch * cin * h * w, 1);
+            let weight = values(cout * cin * kernel * kernel, 2);
+            let bias = values(cout, 3);
+            let ours = conv2d(&x, &weight, Some(&bias), s);
+            let want = reference_conv(&x, &weight, &bias, s);
+            let worst = ours
+                .iter()
+                .zip(&want)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max);
+            assert!(worst < 1e-3, "{s:?}: worst difference {worst}");
+        }
+    }
 
     #[test]
     fn exp_is_within_a_few_ulp_of_libm() {

@@ -79,9 +79,10 @@ impl Conv2d {
         // In inference the direct kernel wins on long rows with few input channels
         // (full-resolution VAE layers), with few output channels (a gemm of 4 rows is
         // mostly packing) and, where its wide AVX2 tile runs, on every layer whose rows
-        // stay in the cache; im2col + gemm elsewhere. candle's convolution
-        // backward (conv_transpose + a vec_dot convolution) is slower than the direct
-        // gradients at every size up to 32 input channels (docs/measurements.md).
+        // stay in the cache or are long (`kernels::has_wide_tile`); im2col + gemm
+        // elsewhere. candle's convolution backward (conv_transpose + a vec_dot
+        // convolution) is slower than the direct gradients at every size up to 32 input
+        // channels (docs/measurements.md).
         let taps = cin * kh * kw;
         let wide = || {
             kernels::has_wide_tile(ConvShape {
@@ -776,7 +777,7 @@ mod tests {
         assert_conv_matches_candle(20, 13, &cases);
     }
 
-    /// im2col + gemm (the route of wide layers whose rows leave the cache, and of every wide
+    /// im2col + gemm (the route of narrow planes of many channels, and of every wide
     /// layer on a CPU without AVX2): the bias folded into the gemm, and (96 x 96 x 9
     /// weights) added after it.
     #[test]
