@@ -43,10 +43,10 @@ pub struct FusionSettings {
     /// How much closer (distance in the decoded class image, whose palette colours span
     /// [-1, 1] per channel: black to green is 2) a pixel's colour must be to a transparent
     /// or specular colour than to a background or diffuse one before the sensor's depth
-    /// there is replaced. 0 follows the class map; more keeps the sensor where the class
-    /// map is unsure; less replaces it where the class map is unsure. The default, 1, asks
-    /// for a colour well inside its class: the grey levels of the embedded model's palette
-    /// lie 1.15 apart.
+    /// there is replaced. 0 (the default) follows the class map; more keeps the sensor where
+    /// the class map is unsure (the grey levels of the embedded model's palette lie 1.15
+    /// apart); less replaces it where the class map is unsure. The see-through test
+    /// ([`Self::see_through_m`]) still guards every measured pixel.
     pub class_margin: f32,
     /// On a transparent or specular pixel where the sensor has depth z, the network's aligned
     /// depth is taken only where it is nearer than the sensor's by more than this many metres
@@ -54,8 +54,9 @@ pub struct FusionSettings {
     /// reading stays. `None`: the class map alone decides.
     pub see_through_m: Option<f32>,
     /// The transparent and specular area of the class map is shrunk by this many pixels
-    /// before use: the decoded class map is blurred across an object's outline, and there
-    /// the sensor usually reads the surface right.
+    /// before use (default 0): the decoded class map is blurred across an object's outline,
+    /// where the sensor usually reads the surface right, but the see-through test already
+    /// keeps those readings, and shrinking cost more object pixels than it kept right.
     pub erode_px: usize,
 }
 
@@ -65,9 +66,9 @@ impl Default for FusionSettings {
             ring_px: 4,
             fade_px: 2,
             min_ring_pixels: 8,
-            class_margin: 1.0,
+            class_margin: 0.0,
             see_through_m: Some(0.02),
-            erode_px: 4,
+            erode_px: 0,
         }
     }
 }
