@@ -418,31 +418,21 @@ fn conv_tile_v3<
         let chunk = ci0..(ci0 + p.ci_chunk).min(s.cin);
         for oy in y0..y1 {
             let at = (oy - y0) * wo;
-            let mut x0 = 0;
-            while x0 < wo {
+            for x0 in (0..wo).step_by(xb) {
+                let t = TileAt {
+                    ci: chunk.clone(),
+                    b,
+                    cb,
+                    oy,
+                    x0,
+                    at: at + x0,
+                };
                 // A last piece of a row of at most 8 columns takes one vector, not two.
                 if XV == 2 && wo - x0 <= 8 {
-                    let t = TileAt {
-                        ci: chunk.clone(),
-                        b,
-                        cb,
-                        oy,
-                        x0,
-                        at: at + x0,
-                    };
                     tile_v3::<CO, CU, 1, K, STRIDE>(simd, p, &t, &bias, lanes);
                 } else {
-                    let t = TileAt {
-                        ci: chunk.clone(),
-                        b,
-                        cb,
-                        oy,
-                        x0,
-                        at: at + x0,
-                    };
                     tile_v3::<CO, CU, XV, K, STRIDE>(simd, p, &t, &bias, lanes);
                 }
-                x0 += xb;
             }
         }
     }
