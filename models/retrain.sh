@@ -161,11 +161,11 @@ $didsee train --data "$WORK/train" --init "$WORK/unet11/model" --out "$WORK/unet
 
 # H. G's model with the validity channel in its sensor-depth image (`depth_input`, the
 #    third channel +1 where the sensor measured, -1 where the fill made the depth up): 4000
-#    latent-space steps on 128x128 crops placed on objects, then 1200 pixel-space steps with
+#    latent-space steps on 128x128 crops placed on objects, then 2400 pixel-space steps with
 #    a checkpoint every 50. Each checkpoint is evaluated on the first 50 validation frames
 #    with the default fusion; the rule (models/README.md): among the checkpoints whose fused
 #    all-pixel and object RMSE are no worse than stage G's, the highest mean of the
-#    transparent and specular IoU (step 1200 on this run). Check the OpenNI2 frame before
+#    transparent and specular IoU (step 1800 on this run). Check the OpenNI2 frame before
 #    embedding it.
 if [ ! -d "$WORK/init13" ]; then
   rm -rf "$WORK/init13.partial"
@@ -183,7 +183,7 @@ latent --init "$WORK/init13" --out "$WORK/unet13" --steps 4000 --batch 4 --crop 
     --object-crops 0.7 --semantic-weight 2 --seed 11 \
     $(resume "$WORK/unet13")
 $didsee train --data "$WORK/train" --init "$WORK/unet13/model" --out "$WORK/unet14" \
-    --steps 1200 --batch 2 --crop 320x192 --lr 1e-4 --object-weight 4 --semantic-weight 0.5 \
+    --steps 2400 --batch 2 --crop 320x192 --lr 1e-4 --object-weight 4 --semantic-weight 0.5 \
     --semantic-object-weight 4 --object-rmse-weight 1 --checkpoint-every 50 \
     --keep-checkpoints 1000 --seed 3 $(resume "$WORK/unet14")
 for c in "$WORK"/unet14/checkpoint-*; do
@@ -193,7 +193,7 @@ for c in "$WORK"/unet14/checkpoint-*; do
 done
 
 rm -rf models/embedded
-cp -r "$WORK/unet14/checkpoint-0001200" models/embedded
+cp -r "$WORK/unet14/checkpoint-0001800" models/embedded
 rm -f models/embedded/optimizer.safetensors models/embedded/trainer_state.json
 echo "models/embedded updated; rebuild (cargo build --release -p didsee-service) to embed it, then:"
 echo "  $didsee eval --dataset synthetic --root $WORK/heldout --backend didsee,didsee:model,fill --out $WORK/eval"
