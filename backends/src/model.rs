@@ -237,7 +237,10 @@ impl Backend for ModelBackend {
             .zip(inputs.iter().zip(&prepared))
         {
             let class_map = result.class_map.unwrap_or_default();
+            let refined = self.model.class_refiner.is_some();
             let untrusted = match &result.semantic_rgb {
+                // The refiner's classes already decide; the margin is the palette readout's.
+                Some(_) if refined => class_map.iter().map(|&c| is_untrusted_class(c)).collect(),
                 Some(image) => {
                     untrusted_surfaces(image, &self.model.config.palette, self.fusion.class_margin)
                 }

@@ -7,6 +7,7 @@
 
 pub mod attention;
 pub mod blocks;
+pub mod class_refiner;
 pub mod clip;
 pub mod config;
 pub mod convert;

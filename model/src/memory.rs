@@ -66,8 +66,15 @@ impl DidSee {
                 attention = attention.max(qkv * LIVE_ATTENTION);
             }
         }
+        // The class refiner, on every frame at once after decoding: its input, a layer's
+        // input and output (twice the width where the coarse branch joins) and the logits.
+        let refiner = self.class_refiner.as_ref().map_or(0, |r| {
+            let c = &r.config;
+            let live = crate::class_refiner::INPUT_CHANNELS + 3 * c.hidden_channels + c.num_classes;
+            n * w * h * F32 * live as u64
+        });
         let inputs = n * w * h * F32 * 3 * (2 + tasks);
-        inputs + vae_peak.max(skips + attention)
+        inputs + vae_peak.max(skips + attention).max(refiner)
     }
 }
 

@@ -8,6 +8,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 
 use crate::attention::SelfAttentionMode;
+use crate::class_refiner::{ClassRefiner, ClassRefinerConfig};
 use crate::config::{
     DepthInput, DidSeeConfig, SchedulerConfig, TargetInput, UNetConfig, VaeConfig,
 };
@@ -38,7 +39,8 @@ pub struct FrameInput<'a> {
 #[derive(Debug, Clone, Default)]
 pub struct FrameOutput {
     pub depth_m: Vec<f32>,
-    /// Class index per pixel (nearest palette colour), when asked for.
+    /// Class index per pixel, when asked for: the class refiner's where the folder has one,
+    /// else the nearest palette colour.
     pub class_map: Option<Vec<u8>>,
     /// The decoded semantic image, [3, H, W] in [-1, 1], when asked for.
     pub semantic_rgb: Option<Vec<f32>>,
@@ -69,6 +71,8 @@ pub struct StageTimes {
     pub encode: Duration,
     pub unet: Duration,
     pub decode: Duration,
+    /// The class refiner (zero without one, or without the class map).
+    pub classes: Duration,
 }
 
 /// Overrides for the ablation: step count and schedule.
@@ -89,6 +93,9 @@ pub struct DidSee {
     pub vae: Vae,
     pub schedule: NoiseSchedule,
     pub config: DidSeeConfig,
+    /// Reads the class map off the decoded semantic image and the frame
+    /// (`class_refiner/`; see [`crate::class_refiner`]). `None`: the nearest palette colour.
+    pub class_refiner: Option<ClassRefiner>,
     embedding: Tensor,
     /// The VAE's weights as loaded (shared with its layers), for checks that they stay frozen.
     vae_weights: std::collections::HashMap<String, Tensor>,
@@ -228,6 +235,7 @@ impl DidSee {
             options.steps.unwrap_or(1),
         )?;
         model.vae_weights = vae_tensors;
+        model.class_refiner = load_class_refiner(&src, &model.config, device)?;
         Ok(model)
     }
 
@@ -252,6 +260,7 @@ impl DidSee {
             vae,
             schedule,
             config,
+            class_refiner: None,
             embedding,
             vae_weights: Default::default(),
             steps,
@@ -326,6 +335,84 @@ impl DidSee {
         };
         let (w, h) = (first.width, first.height);
         let n = frames.len();
+        let run = self.run(frames, want_semantic, &mut times)?;
+        let t3 = Instant::now();
+        let depth_n = run
+            .decoded
+            .narrow(0, 0, n)?
+            .mean(1)?
+            .clamp(-1f32, 1f32)?
+            .flatten_from(1)?
+            .to_vec2::<f32>()?;
+        let (semantic, classes) = if run.decoded.dim(0)? > n {
+            let semantic = run.decoded.narrow(0, n, n)?;
+            let t4 = Instant::now();
+            let classes = match &self.class_refiner {
+                Some(refiner) => Some(refiner.class_map(&run.class_features()?)?),
+                None => None,
+            };
+            times.classes = t4.elapsed();
+            // Clamped as diffusers clamps a decoded image before reading it.
+            let semantic = semantic
+                .clamp(-1f32, 1f32)?
+                .flatten_from(1)?
+                .to_vec2::<f32>()?;
+            (Some(semantic), classes)
+        } else {
+            (None, None)
+        };
+        let mut out = Vec::with_capacity(n);
+        for (i, f) in frames.iter().enumerate() {
+            let [lo, hi] = f.range_m;
+            let depth_m = depth_n[i]
+                .iter()
+                .map(|&v| (v + 1.0) * 0.5 * (hi - lo) + lo)
+                .collect();
+            let (class_map, semantic_rgb) = match &semantic {
+                Some(s) => {
+                    let map = match &classes {
+                        Some(c) => c[i].clone(),
+                        None => self.nearest_palette(&s[i], w * h),
+                    };
+                    (Some(map), Some(s[i].clone()))
+                }
+                None => (None, None),
+            };
+            out.push(FrameOutput {
+                depth_m,
+                class_map,
+                semantic_rgb,
+            });
+        }
+        times.decode += t3.elapsed() - times.classes;
+        Ok((out, times))
+    }
+
+    /// The class refiner's input for a batch of frames, `[n, INPUT_CHANNELS, H, W]` (what
+    /// training the refiner learns from); needs the task switcher.
+    pub fn class_features(&self, frames: &[FrameInput<'_>]) -> Result<Tensor> {
+        if self.tasks() != 2 {
+            return Err(ModelError::Invalid(
+                "a class map needs the task switcher (this model has none)".into(),
+            ));
+        }
+        let mut times = StageTimes::default();
+        self.run(frames, true, &mut times)?.class_features()
+    }
+
+    /// Preprocess, encode, denoise and decode: the frames' own pixels of the model's input
+    /// images and of its decoded outputs.
+    fn run(
+        &self,
+        frames: &[FrameInput<'_>],
+        want_semantic: bool,
+        times: &mut StageTimes,
+    ) -> Result<Run> {
+        let first = frames
+            .first()
+            .ok_or_else(|| ModelError::Invalid("an empty batch".into()))?;
+        let (w, h) = (first.width, first.height);
+        let n = frames.len();
         let t0 = Instant::now();
         let mut rgb = Vec::with_capacity(n * 3 * w * h);
         let mut depth = Vec::with_capacity(n * 3 * w * h);
@@ -343,64 +430,28 @@ impl DidSee {
             ],
             0,
         )?;
-        let (images, placement) = self.pad_frames(&images)?;
+        let (padded, placement) = self.pad_frames(&images)?;
         times.preprocess = t0.elapsed();
 
         let t1 = Instant::now();
-        let latents = self.encode(&images)?;
+        let latents = self.encode(&padded)?;
         let (z_rgb, z_depth) = (latents.narrow(0, 0, n)?, latents.narrow(0, n, n)?);
         times.encode = t1.elapsed();
 
         let t2 = Instant::now();
-        let tasks = self.tasks();
         let x0 = self.denoise(&z_rgb, &z_depth)?;
         times.unet = t2.elapsed();
 
         let t3 = Instant::now();
-        let decode_n = if want_semantic && tasks == 2 {
+        let decode_n = if want_semantic && self.tasks() == 2 {
             2 * n
         } else {
             n
         };
         let decoded = self.decode(&x0.narrow(0, 0, decode_n)?)?;
         let decoded = placement.crop(&decoded)?.contiguous()?;
-        let depth_n = decoded
-            .narrow(0, 0, n)?
-            .mean(1)?
-            .clamp(-1f32, 1f32)?
-            .flatten_from(1)?
-            .to_vec2::<f32>()?;
-        let semantic = if decode_n > n {
-            // Clamped as diffusers clamps a decoded image before reading it.
-            Some(
-                decoded
-                    .narrow(0, n, n)?
-                    .clamp(-1f32, 1f32)?
-                    .flatten_from(1)?
-                    .to_vec2::<f32>()?,
-            )
-        } else {
-            None
-        };
-        let mut out = Vec::with_capacity(n);
-        for (i, f) in frames.iter().enumerate() {
-            let [lo, hi] = f.range_m;
-            let depth_m = depth_n[i]
-                .iter()
-                .map(|&v| (v + 1.0) * 0.5 * (hi - lo) + lo)
-                .collect();
-            let (class_map, semantic_rgb) = match &semantic {
-                Some(s) => (Some(self.nearest_palette(&s[i], w * h)), Some(s[i].clone())),
-                None => (None, None),
-            };
-            out.push(FrameOutput {
-                depth_m,
-                class_map,
-                semantic_rgb,
-            });
-        }
         times.decode = t3.elapsed();
-        Ok((out, times))
+        Ok(Run { images, decoded })
     }
 
     /// How many task halves one UNet batch holds (2 with the task switcher: depth, semantic).
@@ -487,6 +538,72 @@ impl DidSee {
             })
             .collect()
     }
+}
+
+/// What [`DidSee::run`] produced for `n` frames.
+struct Run {
+    /// `[2n, 3, H, W]`: the RGB images, then the depth images, in [-1, 1].
+    images: Tensor,
+    /// `[n or 2n, 3, H, W]`: the decoded depth images, then (when asked for) the semantic ones.
+    decoded: Tensor,
+}
+
+impl Run {
+    fn class_features(&self) -> Result<Tensor> {
+        let n = self.images.dim(0)? / 2;
+        if self.decoded.dim(0)? != 2 * n {
+            return Err(ModelError::Invalid(
+                "class features need the decoded semantic images".into(),
+            ));
+        }
+        ClassRefiner::features(
+            &self.decoded.narrow(0, n, n)?,
+            &self.decoded.narrow(0, 0, n)?,
+            &self.images.narrow(0, 0, n)?,
+            &self.images.narrow(0, n, n)?,
+        )
+    }
+}
+
+/// `class_refiner/` of a model folder, if it has one, checked against the palette.
+fn load_class_refiner(
+    src: &ModelSource<'_>,
+    config: &DidSeeConfig,
+    device: &Device,
+) -> Result<Option<ClassRefiner>> {
+    const CONFIG: &str = "class_refiner/config.json";
+    if !src.exists(CONFIG) {
+        return Ok(None);
+    }
+    let refiner_config: ClassRefinerConfig = src.json(CONFIG)?;
+    if refiner_config.num_classes != config.palette.len() {
+        return Err(ModelError::File {
+            path: src.label(CONFIG),
+            message: format!(
+                "num_classes: {}, but didsee.json's palette has {} colours (they must match)",
+                refiner_config.num_classes,
+                config.palette.len()
+            ),
+        });
+    }
+    let file = src.weights_file("class_refiner")?;
+    let tensors = src.tensors(&file, device)?;
+    let varmap = VarMap::new();
+    let refiner = ClassRefiner::new(
+        VarBuilder::from_varmap(&varmap, DType::F32, device),
+        refiner_config,
+    )
+    .map_err(|e| ModelError::File {
+        path: src.label(CONFIG),
+        message: e.to_string(),
+    })?;
+    set_vars(&varmap, &tensors, &src.label(&file))?;
+    // Inference reads plain tensors, so the convolutions take the inference kernels.
+    let plain: std::collections::HashMap<String, Tensor> = tensors;
+    Ok(Some(ClassRefiner::new(
+        VarBuilder::from_tensors(plain, DType::F32, device),
+        refiner.config,
+    )?))
 }
 
 /// Copies loaded weights into the Vars a VarMap-built module created, refusing any name the

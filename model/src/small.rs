@@ -186,17 +186,94 @@ mod tests {
         let (w, h) = (64, 48);
         let rgb = vec![100u8; w * h * 3];
         let depth = vec![0.8f32; w * h];
-        let f = FrameInput {
-            width: w,
-            height: h,
-            rgb: &rgb,
-            depth_m: &depth,
-            measured: None,
-            range_m: [0.3, 1.5],
-        };
+        let f = frame(w, h, &rgb, &depth);
         let (out, _) = m.predict(&[f], true).unwrap();
         assert_eq!(out[0].depth_m.len(), w * h);
         assert!(out[0].depth_m.iter().all(|d| (0.3..=1.5).contains(d)));
         assert_eq!(out[0].class_map.as_ref().unwrap().len(), w * h);
+    }
+
+    /// A `w` x `h` frame in [0.3, 1.5] m, every pixel measured.
+    fn frame<'a>(w: usize, h: usize, rgb: &'a [u8], depth_m: &'a [f32]) -> FrameInput<'a> {
+        FrameInput {
+            width: w,
+            height: h,
+            rgb,
+            depth_m,
+            measured: None,
+            range_m: [0.3, 1.5],
+        }
+    }
+
+    /// Writes a small model folder with random weights under `dir` and returns its path.
+    fn small_folder(dir: &Path) -> std::path::PathBuf {
+        let vae_dir = dir.join("vae-run");
+        VaeTrainer::new(vae_config().unwrap(), &Device::Cpu)
+            .unwrap()
+            .save(&vae_dir)
+            .unwrap();
+        let out = dir.join("model");
+        init_folder(&vae_dir, None, &out, [0.3, 1.5], 7).unwrap();
+        out
+    }
+
+    /// Adds a random `class_refiner/` of `num_classes` to a model folder.
+    fn add_refiner(folder: &Path, num_classes: usize) {
+        use crate::class_refiner::{ClassRefiner, ClassRefinerConfig};
+        let varmap = candle_nn::VarMap::new();
+        let config = ClassRefinerConfig {
+            hidden_channels: 4,
+            layers: 2,
+            num_classes,
+            coarse_layers: 1,
+            coarse_factor: 4,
+            class_bias: Vec::new(),
+        };
+        let vb = candle_nn::VarBuilder::from_varmap(&varmap, candle_core::DType::F32, &Device::Cpu);
+        ClassRefiner::new(vb, config.clone()).unwrap();
+        let sub = folder.join("class_refiner");
+        std::fs::create_dir_all(&sub).unwrap();
+        std::fs::write(sub.join("config.json"), pretty(&config).unwrap()).unwrap();
+        varmap
+            .save(sub.join("diffusion_pytorch_model.safetensors"))
+            .unwrap();
+    }
+
+    #[test]
+    fn a_class_refiner_in_the_folder_gives_the_class_map() {
+        let tmp = tempfile::tempdir().unwrap();
+        let folder = small_folder(tmp.path());
+        add_refiner(&folder, 4);
+        let m = DidSee::load(&folder, &Device::Cpu, &LoadOptions::default()).unwrap();
+        let refiner = m.class_refiner.as_ref().expect("class_refiner/ is loaded");
+        let (w, h) = (40, 24);
+        let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 37 % 251) as u8).collect();
+        let depth: Vec<f32> = (0..w * h).map(|i| 0.4 + (i % 17) as f32 * 0.05).collect();
+        let f = frame(w, h, &rgb, &depth);
+        let (out, _) = m.predict(&[f], true).unwrap();
+        let want = refiner.class_map(&m.class_features(&[f]).unwrap()).unwrap();
+        let got = out[0].class_map.as_ref().unwrap();
+        assert_eq!(got, &want[0]);
+        // Not the palette readout: the refiner decides.
+        let palette = m.nearest_palette(out[0].semantic_rgb.as_ref().unwrap(), w * h);
+        assert_ne!(
+            got, &palette,
+            "a random refiner agreeing with the palette everywhere"
+        );
+    }
+
+    #[test]
+    fn a_class_refiner_must_have_one_class_per_palette_colour() {
+        let tmp = tempfile::tempdir().unwrap();
+        let folder = small_folder(tmp.path());
+        add_refiner(&folder, 3);
+        let e = DidSee::load(&folder, &Device::Cpu, &LoadOptions::default())
+            .err()
+            .expect("3 classes against a palette of 4")
+            .to_string();
+        assert!(
+            e.contains("num_classes: 3") && e.contains("4 colours"),
+            "{e}"
+        );
     }
 }

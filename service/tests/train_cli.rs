@@ -337,4 +337,64 @@ fn synth_train_vae_init_train_and_resume_make_a_servable_model() {
         &Default::default(),
     )
     .unwrap();
+
+    // A class refiner for that model: trained, resumed, and read back with the folder.
+    let refiner_run = t.join("refiner-run");
+    let refiner = |steps: &str, extra: &[&str]| {
+        let mut args = vec![
+            "train-refiner",
+            "--data",
+            p(&data),
+            "--init",
+            p(&init),
+            "--out",
+            p(&refiner_run),
+            "--steps",
+            steps,
+            "--batch",
+            "2",
+            "--crop",
+            "32x32",
+            "--layers",
+            "2",
+            "--coarse-layers",
+            "1",
+            "--checkpoint-every",
+            "1",
+        ];
+        args.extend(extra);
+        didsee(&args)
+    };
+    let o = refiner("2", &["--class-weights", "1,2"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--class-weights") && err.contains("4 classes"),
+        "{err}"
+    );
+    let o = refiner("2", &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = refiner("3", &["--resume"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let log = log_lines(&refiner_run);
+    assert_eq!(
+        log.iter().map(|e| e["step"].as_u64()).collect::<Vec<_>>(),
+        [Some(1), Some(2), Some(3)]
+    );
+    for e in &log {
+        assert!(
+            e["cross_entropy"]
+                .as_f64()
+                .is_some_and(|v| v.is_finite() && v > 0.0),
+            "{e}"
+        );
+    }
+    let m = didsee_model::DidSee::load(
+        &refiner_run.join("model"),
+        &candle_core::Device::Cpu,
+        &Default::default(),
+    )
+    .unwrap();
+    let config = &m.class_refiner.as_ref().expect("class_refiner/").config;
+    assert_eq!((config.layers, config.coarse_layers), (2, 1));
 }

@@ -11,7 +11,7 @@ use didsee_model::train::unet::DepthBatch;
 use didsee_proto::DepthRange;
 use indicatif::ProgressBar;
 
-use crate::data::Dataset;
+use crate::data::{Dataset, Sample};
 use crate::synth::rng::Rng;
 use crate::LabError;
 use didsee_backends::model::{measured_pixels, model_input_depth};
@@ -75,6 +75,36 @@ pub fn check_crop(crop: (usize, usize), frame: (usize, usize)) -> Result<(), Str
     Ok(())
 }
 
+/// The class map of a training frame, checked: it has one, its ids fit the palette's
+/// `classes`, and the frame has the size of the first (`size`, which the first sets).
+pub(super) fn training_classes(
+    s: &Sample,
+    size: &mut Option<(usize, usize)>,
+    classes: usize,
+) -> Result<Vec<u8>, LabError> {
+    match *size {
+        None => *size = Some((s.width, s.height)),
+        Some((w, h)) if (s.width, s.height) != (w, h) => {
+            return Err(LabError::Options(format!(
+                "frame {}: {}x{}, but the first frame is {w}x{h}; training needs one size",
+                s.id, s.width, s.height
+            )));
+        }
+        Some(_) => {}
+    }
+    let class = s
+        .class_map
+        .clone()
+        .ok_or_else(|| LabError::Options(format!("frame {}: no class map to learn from", s.id)))?;
+    if let Some(&bad) = class.iter().find(|&&c| usize::from(c) >= classes) {
+        return Err(LabError::Options(format!(
+            "frame {}: class id {bad}, but the model's palette has {classes} colours",
+            s.id
+        )));
+    }
+    Ok(class)
+}
+
 fn normalise(d: f32, range: DepthRange) -> f32 {
     2.0 * (d.clamp(range.min_m, range.max_m) - range.min_m) / (range.max_m - range.min_m) - 1.0
 }
@@ -97,30 +127,10 @@ impl TrainingSet {
         }
         progress.set_length(n as u64);
         let mut frames = Vec::with_capacity(n);
-        let (mut width, mut height) = (0, 0);
+        let mut size = None;
         for i in 0..n {
             let s = data.load(i)?;
-            if i == 0 {
-                (width, height) = (s.width, s.height);
-            } else if (s.width, s.height) != (width, height) {
-                return Err(LabError::Options(format!(
-                    "frame {}: {}x{}, but the first frame is {width}x{height}; training needs one size",
-                    s.id, s.width, s.height
-                )));
-            }
-            let class = s.class_map.clone().ok_or_else(|| {
-                LabError::Options(format!(
-                    "frame {}: no class map (the semantic loss needs one)",
-                    s.id
-                ))
-            })?;
-            if let Some(&bad) = class.iter().find(|&&c| c as usize >= palette.len()) {
-                return Err(LabError::Options(format!(
-                    "frame {}: class id {bad}, but the model's palette has {} colours",
-                    s.id,
-                    palette.len()
-                )));
-            }
+            let class = training_classes(&s, &mut size, palette.len())?;
             let raw: Vec<f32> = s
                 .raw_depth_m
                 .iter()
@@ -159,6 +169,7 @@ impl TrainingSet {
             });
             progress.inc(1);
         }
+        let (width, height) = size.unwrap_or_default();
         Ok(Self {
             frames,
             width,

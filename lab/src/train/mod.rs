@@ -1,7 +1,9 @@
-//! Training: the data ([`data`]), the loop both trainers share ([`run`]), and the two trainers,
-//! the UNet with the paper's recipe ([`unet`]) and the small autoencoder ([`vae`]).
+//! Training: the data ([`data`]), the loop the trainers share ([`run`]), and the trainers: the
+//! UNet with the paper's recipe ([`unet`]), the small autoencoder ([`vae`]) and the class
+//! refiner ([`refiner`]).
 
 pub mod data;
+pub mod refiner;
 pub mod run;
 pub mod unet;
 pub mod vae;

@@ -68,6 +68,9 @@ enum Command {
     Train(Box<train::TrainArgs>),
     /// Train the small autoencoder of the embedded model on RGB, depth and palette images.
     TrainVae(Box<train::TrainVaeArgs>),
+    /// Train a class refiner for a model folder: a small full-resolution network that reads
+    /// the class map off the decoded semantic image and the frame (written to class_refiner/).
+    TrainRefiner(Box<train::TrainRefinerArgs>),
     /// Write the embedded model's starting folder: a trained small VAE and a fresh UNet.
     InitSmall(train::InitSmallArgs),
     /// Turn a stock SD2 folder into a DidSee-shaped one (12-channel conv_in, task switcher,
@@ -102,6 +105,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Synth(a) => synth::run(a),
         Command::Train(a) => train::train(*a),
         Command::TrainVae(a) => train::train_vae(*a),
+        Command::TrainRefiner(a) => train::train_refiner(*a),
         Command::InitSmall(a) => train::init_small(a),
         Command::EvalExamples { out } => eval::write_examples(&out),
         Command::Bench(b) => bench::run(b),

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use didsee_lab::train::refiner::{train_refiner as train_refiner_loop, RefinerConfig};
 use didsee_lab::train::unet::{train_unet, LossSpace, Objective, UNetConfig};
 use didsee_lab::train::vae::{train_vae as train_vae_loop, VaeConfig};
 use didsee_lab::train::LoopConfig;
@@ -170,6 +171,35 @@ pub struct TrainVaeArgs {
     common: Common,
 }
 
+#[derive(Args, Debug)]
+pub struct TrainRefinerArgs {
+    /// The model folder whose outputs the refiner learns to read (kept frozen; its files are
+    /// copied into every checkpoint). Give it again with --resume.
+    #[arg(long)]
+    init: PathBuf,
+    /// Width of the refiner's hidden convolutions. Ignored with --resume.
+    #[arg(long, default_value_t = 16)]
+    hidden_channels: usize,
+    /// Number of its 3x3 convolutions. Ignored with --resume.
+    #[arg(long, default_value_t = 4)]
+    layers: usize,
+    /// 3x3 convolutions of its coarse branch (at 1/--coarse-factor of the frame, joined
+    /// before the second layer; 0: none). Ignored with --resume.
+    #[arg(long, default_value_t = 0)]
+    coarse_layers: usize,
+    /// Average-pooling factor of the coarse branch. Ignored with --resume.
+    #[arg(long, default_value_t = 4)]
+    coarse_factor: usize,
+    /// Cross-entropy weight of each class in palette order, comma-separated (the embedded
+    /// palette: background, diffuse, transparent, specular).
+    #[arg(long, default_value = "1,2,2,2")]
+    class_weights: String,
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    #[command(flatten)]
+    common: Common,
+}
+
 pub(crate) fn parse_crop(s: &str) -> Result<(usize, usize)> {
     let (w, h) = s
         .split_once('x')
@@ -289,6 +319,26 @@ pub fn train_vae(a: TrainVaeArgs) -> Result<()> {
         object_crops: a.object_crops,
     };
     train_vae_loop(&cfg, &vae)?;
+    Ok(())
+}
+
+pub fn train_refiner(a: TrainRefinerArgs) -> Result<()> {
+    let cfg = a.common.loop_config(a.lr)?;
+    let class_weights = a
+        .class_weights
+        .split(',')
+        .map(|w| positive_weight(w.trim()))
+        .collect::<std::result::Result<Vec<f32>, String>>()
+        .map_err(|e| anyhow::anyhow!("--class-weights {}: {e}", a.class_weights))?;
+    let rc = RefinerConfig {
+        init: a.init,
+        hidden_channels: a.hidden_channels,
+        layers: a.layers,
+        coarse_layers: a.coarse_layers,
+        coarse_factor: a.coarse_factor,
+        class_weights,
+    };
+    train_refiner_loop(&cfg, &rc)?;
     Ok(())
 }
 

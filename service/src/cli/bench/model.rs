@@ -109,8 +109,8 @@ pub fn run(a: ModelArgs) -> Result<()> {
     let n = a.width * a.height;
     let rgb: Vec<u8> = (0..n * 3).map(|i| (i % 251) as u8).collect();
     let depth: Vec<f32> = (0..n).map(|i| 0.5 + (i % 640) as f32 / 1000.0).collect();
-    println!("| batch | preprocess (ms) | VAE encode (ms) | UNet (ms) | VAE decode (ms) | per call (ms) | per request (ms) |");
-    println!("|---|---|---|---|---|---|---|");
+    println!("| batch | preprocess (ms) | VAE encode (ms) | UNet (ms) | VAE decode (ms) | class refiner (ms) | per call (ms) | per request (ms) |");
+    println!("|---|---|---|---|---|---|---|---|");
     let frame = FrameInput {
         width: a.width,
         height: a.height,
@@ -133,11 +133,12 @@ pub fn run(a: ModelArgs) -> Result<()> {
         }
         let per_call = median(calls.iter().map(|c| c.1));
         println!(
-            "| {b} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |",
+            "| {b} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |",
             ms(median(calls.iter().map(|c| c.0.preprocess))),
             ms(median(calls.iter().map(|c| c.0.encode))),
             ms(median(calls.iter().map(|c| c.0.unet))),
             ms(median(calls.iter().map(|c| c.0.decode))),
+            ms(median(calls.iter().map(|c| c.0.classes))),
             ms(per_call),
             ms(per_call) / b as f64
         );
