@@ -93,12 +93,24 @@ fn fused_output_keeps_the_sensor_depth_where_it_can_be_trusted() {
     let service = unique_service("fused");
     let model_arg = tiny_model().to_string_lossy().to_string();
     let _daemon = start_daemon(&service, &["--backend", "didsee", "--model", &model_arg]);
+    check_fused_output_keeps_the_sensor_depth(&service);
+}
+
+/// The same through the embedded model, whose class map comes from its class refiner.
+#[test]
+fn fused_output_of_the_embedded_model_keeps_the_sensor_depth_where_it_can_be_trusted() {
+    let service = unique_service("fused-embedded");
+    let _daemon = start_default_daemon(&service);
+    check_fused_output_keeps_the_sensor_depth(&service);
+}
+
+fn check_fused_output_keeps_the_sensor_depth(service: &str) {
     let (w, h) = (40u32, 30u32);
     let (rgb, depth_mm) = frame_data(w as usize, h as usize, true);
     let frame = Frame::realsense(w, h, &rgb, &depth_mm, 0.001)
         .with_semantic()
         .with_source_map();
-    let mut client = Client::connect(&service).unwrap();
+    let mut client = Client::connect(service).unwrap();
     let done = client.complete(&frame).unwrap();
     let classes = done.class_map.as_deref().unwrap();
     let source = done.source_map.as_deref().unwrap();

@@ -19,6 +19,8 @@ macro_rules! model_file {
 
 /// The files of `models/embedded/`, by their diffusers-layout paths.
 pub static FILES: &[(&str, &[u8])] = &[
+    model_file!("class_refiner/config.json"),
+    model_file!("class_refiner/diffusion_pytorch_model.safetensors"),
     model_file!("didsee.json"),
     model_file!("empty_prompt_embedding.safetensors"),
     model_file!("model_index.json"),
@@ -58,6 +60,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         export(dir.path()).unwrap();
         let f = DidSee::load(dir.path(), &dev, &LoadOptions::default()).unwrap();
+        // Its class map is read by the class refiner (models/README.md, stage I).
+        assert!(m.class_refiner.is_some() && f.class_refiner.is_some());
         let (w, h) = (64, 48);
         let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i % 200) as u8).collect();
         let depth: Vec<f32> = (0..w * h).map(|i| 0.6 + (i % w) as f32 * 0.005).collect();
