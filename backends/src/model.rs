@@ -9,7 +9,7 @@ use candle_core::Device;
 use didsee_model::folder::ModelSource;
 use didsee_model::{DidSee, FrameInput, LoadOptions};
 use didsee_proto::{ColorEncoding, DepthRange};
-use tracing::info;
+use tracing::{info, warn};
 
 use crate::backend::{Backend, BackendError, BackendInput, BackendOutput};
 use crate::embedded;
@@ -78,6 +78,13 @@ impl ModelBackend {
         let model = DidSee::load_from(source, &device, &options, None)
             .map_err(|e| BackendError::Failed(format!("loading {name}: {e}")))?;
         info!(model = %name, secs = t.elapsed().as_secs_f32(), "model loaded");
+        if model.class_refiner.is_some() && spec.fusion.class_margin != 0.0 {
+            warn!(
+                model = %name,
+                class_margin = spec.fusion.class_margin,
+                "--fusion-class-margin has no effect: this model's class refiner decides the classes (set class_bias in class_refiner/config.json instead)"
+            );
+        }
         Ok(Self {
             model,
             name,

@@ -21,7 +21,9 @@ pub struct FusionArgs {
     /// Fusion: how much nearer a transparent or specular colour than a background or diffuse
     /// one a pixel of the decoded class image must be before the sensor's depth there is
     /// replaced (0: the class map as it is; more trusts the sensor where the class map is
-    /// unsure). Palette colours span [-1, 1] per channel; black to green is 2.
+    /// unsure). Palette colours span [-1, 1] per channel; black to green is 2. Models whose
+    /// class map a class refiner reads (the embedded one) ignore it: set `class_bias` in
+    /// their class_refiner/config.json instead.
     #[arg(long, default_value_t = FusionSettings::default().class_margin, allow_negative_numbers = true, value_parser = class_margin)]
     pub fusion_class_margin: f32,
     /// Fusion: on a transparent or specular pixel the sensor measured, the network's depth
