@@ -384,7 +384,7 @@ impl DidSee {
                 semantic_rgb,
             });
         }
-        times.decode += t3.elapsed() - times.classes;
+        times.decode += t3.elapsed().saturating_sub(times.classes);
         Ok((out, times))
     }
 
