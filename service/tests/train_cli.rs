@@ -372,6 +372,23 @@ fn synth_train_vae_init_train_and_resume_make_a_servable_model() {
         err.contains("--class-weights") && err.contains("4 classes"),
         "{err}"
     );
+    let o = didsee(&[
+        "train-refiner",
+        "--data",
+        p(&data),
+        "--init",
+        p(&init),
+        "--out",
+        p(&t.join("refiner-wide-crop")),
+        "--crop",
+        "96x32",
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--crop 96x32") && err.contains("64x64"),
+        "{err}"
+    );
     let o = refiner("2", &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let o = refiner("3", &["--resume"]);

@@ -173,6 +173,10 @@ fn model_frames(model: &DidSee, cfg: &LoopConfig) -> Result<(Vec<Frame>, usize, 
     for i in 0..n {
         let s = dataset.load(i)?;
         let class = training_classes(&s, &mut size, model.config.palette.len())?;
+        if i == 0 {
+            // Before the model has run over every frame.
+            check_refiner_crop(cfg.crop, (s.width, s.height))?;
+        }
         // As the daemon prepares a request without an explicit range.
         let range = auto_range(&s.raw_depth_m, trained);
         let depth_m = model_input_depth(&s.raw_depth_m, s.width, s.height, range);
@@ -195,6 +199,18 @@ fn model_frames(model: &DidSee, cfg: &LoopConfig) -> Result<(Vec<Frame>, usize, 
     pb.finish_and_clear();
     let (width, height) = size.unwrap_or_default();
     Ok((frames, width, height))
+}
+
+/// A crop the refiner can train on: positive and inside the frames (no multiple needed: the
+/// coarse branch pads).
+fn check_refiner_crop(crop: (usize, usize), frame: (usize, usize)) -> Result<(), LabError> {
+    if crop.0 == 0 || crop.1 == 0 || crop.0 > frame.0 || crop.1 > frame.1 {
+        return Err(LabError::Options(format!(
+            "--crop {}x{}: must be positive and fit the {}x{} frames",
+            crop.0, crop.1, frame.0, frame.1
+        )));
+    }
+    Ok(())
 }
 
 /// Trains a class refiner for the model of `rc.init` (or resumes `cfg.out`), then writes
@@ -240,12 +256,6 @@ pub fn train_refiner(cfg: &LoopConfig, rc: &RefinerConfig) -> Result<PathBuf, La
     }
     let (frames, width, height) = model_frames(&model, cfg)?;
     drop(model);
-    if cfg.crop.0 > width || cfg.crop.1 > height || cfg.crop.0 == 0 || cfg.crop.1 == 0 {
-        return Err(LabError::Options(format!(
-            "--crop {}x{}: must be positive and fit the {width}x{height} frames",
-            cfg.crop.0, cfg.crop.1
-        )));
-    }
     let vars = named_vars(&varmap)?;
     let mut opt = cfg.optimiser(&vars)?;
     if let Some((dir, _)) = &resumed {
