@@ -257,25 +257,14 @@ pub fn weighted_cross_entropy(
             class_weights.len()
         )));
     }
+    let log_p = candle_nn::ops::log_softmax(logits, 1)?;
+    let target = classes.reshape((b, 1, h, w))?.contiguous()?;
+    let picked = log_p.gather(&target, 1)?.squeeze(1)?;
     let table = Tensor::new(class_weights, logits.device())?;
     let weights = table
         .index_select(&classes.flatten_all()?, 0)?
         .reshape((b, h, w))?;
-    pixel_weighted_cross_entropy(logits, classes, &weights)
-}
-
-/// Cross-entropy of `logits` `[B, K, H, W]` against `classes` `[B, H, W]` (u32), the
-/// `weights`-weighted mean over the pixels (`[B, H, W]`, f32).
-pub fn pixel_weighted_cross_entropy(
-    logits: &Tensor,
-    classes: &Tensor,
-    weights: &Tensor,
-) -> Result<Tensor> {
-    let (b, _, h, w) = logits.dims4()?;
-    let log_p = candle_nn::ops::log_softmax(logits, 1)?;
-    let target = classes.reshape((b, 1, h, w))?.contiguous()?;
-    let picked = log_p.gather(&target, 1)?.squeeze(1)?;
-    let total = (picked.neg()? * weights)?.sum_all()?;
+    let total = (picked.neg()? * &weights)?.sum_all()?;
     Ok((total / weights.sum_all()?.clamp(1e-6f32, f32::INFINITY)?)?)
 }
 

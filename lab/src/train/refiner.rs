@@ -11,7 +11,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use didsee_backends::model::{auto_range, measured_pixels, model_input_depth};
 use didsee_model::class_refiner::{
-    pixel_weighted_cross_entropy, ClassRefiner, ClassRefinerConfig, INPUT_CHANNELS,
+    weighted_cross_entropy, ClassRefiner, ClassRefinerConfig, INPUT_CHANNELS,
 };
 use didsee_model::folder::ModelSource;
 use didsee_model::train::named_vars;
@@ -66,13 +66,12 @@ struct RefinerTask {
 
 impl RefinerTask {
     /// `n` random crops (flipped left-right with probability 1/2): features
-    /// `[n, INPUT_CHANNELS, h, w]`, classes `[n, h, w]` and the loss weights of their pixels.
-    fn draw(&self, rng: &mut Rng) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
+    /// `[n, INPUT_CHANNELS, h, w]` and classes `[n, h, w]`.
+    fn draw(&self, rng: &mut Rng) -> candle_core::Result<(Tensor, Tensor)> {
         let (cw, ch) = self.crop;
         let (n, px, frame_px) = (self.batch, cw * ch, self.width * self.height);
         let mut x = vec![0f32; n * INPUT_CHANNELS * px];
         let mut y = vec![0u32; n * px];
-        let mut weight = vec![0f32; n * px];
         for b in 0..n {
             let f = &self.frames[rng.int(0, self.frames.len() as u32 - 1) as usize];
             let x0 = rng.int(0, (self.width - cw) as u32) as usize;
@@ -83,9 +82,7 @@ impl RefinerTask {
                     let sx = if flip { x0 + cw - 1 - col } else { x0 + col };
                     let src = (y0 + row) * self.width + sx;
                     let dst = row * cw + col;
-                    let class = f.class[src];
-                    y[b * px + dst] = u32::from(class);
-                    weight[b * px + dst] = self.class_weights[usize::from(class)];
+                    y[b * px + dst] = u32::from(f.class[src]);
                     for c in 0..INPUT_CHANNELS {
                         x[(b * INPUT_CHANNELS + c) * px + dst] = f.features[c * frame_px + src];
                     }
@@ -95,16 +92,15 @@ impl RefinerTask {
         Ok((
             Tensor::from_vec(x, (n, INPUT_CHANNELS, ch, cw), &self.device)?,
             Tensor::from_vec(y, (n, ch, cw), &self.device)?,
-            Tensor::from_vec(weight, (n, ch, cw), &self.device)?,
         ))
     }
 }
 
 impl TrainTask for RefinerTask {
     fn micro_batch(&mut self, rng: &mut Rng) -> Result<MicroBatch, LabError> {
-        let (x, classes, weights) = self.draw(rng)?;
+        let (x, classes) = self.draw(rng)?;
         let logits = self.refiner.forward(&x)?;
-        let loss = pixel_weighted_cross_entropy(&logits, &classes, &weights)?;
+        let loss = weighted_cross_entropy(&logits, &classes, &self.class_weights)?;
         let hits = logits
             .argmax(1)?
             .eq(&classes)?
