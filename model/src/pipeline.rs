@@ -597,11 +597,11 @@ fn load_class_refiner(
         path: src.label(CONFIG),
         message: e.to_string(),
     })?;
+    // The Vars only check the file's names and shapes (set_vars refuses extras too);
+    // inference reads plain tensors, so the convolutions take the inference kernels.
     set_vars(&varmap, &tensors, &src.label(&file))?;
-    // Inference reads plain tensors, so the convolutions take the inference kernels.
-    let plain: std::collections::HashMap<String, Tensor> = tensors;
     Ok(Some(ClassRefiner::new(
-        VarBuilder::from_tensors(plain, DType::F32, device),
+        VarBuilder::from_tensors(tensors, DType::F32, device),
         refiner.config,
     )?))
 }
