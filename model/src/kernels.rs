@@ -4,14 +4,18 @@
 //! channels and full image resolution, and its GroupNorm makes five passes over memory. The
 //! embedded model's VAE spends almost all its time in exactly those layers, so they get direct
 //! kernels here; with AVX2 register tiles (picked at run time) the direct convolution also
-//! beats im2col + gemm on the UNet's layers and on SD2's full-resolution ones. They are
+//! beats im2col + gemm on the UNet's layers and on SD2's full-resolution ones, on a CPU
+//! without AVX-512 (with it, gemm's AVX-512 kernels take those layers). They are
 //! forward-only: [`crate::layers`] uses them when no gradient is being recorded and falls
 //! back to candle's differentiable ops otherwise.
 
 use multiversion::multiversion;
 use multiversion::target::selected_target;
 #[cfg(target_arch = "x86_64")]
-use pulp::{f32x8, x86::V3};
+use pulp::{
+    f32x8,
+    x86::{V3, V4},
+};
 use rayon::prelude::*;
 
 /// Geometry of a square-kernel 2-D convolution.
@@ -92,10 +96,20 @@ fn split_phases(xp: &mut [f32], wp: usize) {
 /// channel and kernel tap. Tasks are (sample, channel block, row block); each writes its
 /// rows of the output in place.
 pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
+    conv2d_in(x, weight, bias, s, simd_tile(s))
+}
+
+/// [`conv2d`] in the given register tile (`None`: the portable one).
+fn conv2d_in(
+    x: &[f32],
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    s: ConvShape,
+    tile: Option<SimdTile>,
+) -> Vec<f32> {
     let (ho, wo) = s.out_size();
     let (k, st) = (s.kernel, s.stride);
     let hp = s.height + 2 * s.padding;
-    let tile = simd_tile(s);
     let (co_block, x_block) = tile.map_or((CO_BLOCK, X_BLOCK), |t| (t.channels, t.columns()));
     // Wide enough that a full tile past the last column still reads inside the buffer.
     let wo_tiles = wo.div_ceil(x_block) * x_block;
@@ -356,11 +370,34 @@ fn channels_in_cache(s: ConvShape, wp: usize) -> usize {
 /// 640 x 20, 4x at 1280 x 10 (docs/measurements.md).
 const WIDE_TILE_MIN_CHUNKED_COLUMNS: usize = 256;
 
-/// The AVX2 tile [`conv2d`] runs `s` in, if any, where the CPU has AVX2 + FMA: the narrow
-/// tile for 3x3 kernels at stride 1 up to 8 output channels; the wide one above, for 3x3
-/// kernels at stride 1 or 2 and unpadded 1x1 ones, where every input channel's rows fit
-/// the cache or the rows are long ([`WIDE_TILE_MIN_CHUNKED_COLUMNS`]).
+/// The AVX2 tile [`conv2d`] runs `s` in, if any: [`avx2_tile`], except that on a CPU with
+/// AVX-512 the wide tile keeps only layers of at most [`WIDE_TILE_MAX_CHANNELS_AVX512`]
+/// channels whose input rows all fit the cache; the others go to im2col + gemm.
 fn simd_tile(s: ConvShape) -> Option<SimdTile> {
+    let tile = avx2_tile(s);
+    #[cfg(target_arch = "x86_64")]
+    if tile == Some(WIDE_TILE) && V4::try_new().is_some() {
+        let wp = s.width.div_ceil(8) * 8 + 2;
+        let fits = channels_in_cache(s, wp) >= s.cin;
+        if !fits || s.cin.max(s.cout) > WIDE_TILE_MAX_CHANNELS_AVX512 {
+            return None;
+        }
+    }
+    tile
+}
+
+/// The most channels of a layer the wide AVX2 tile runs on a CPU with AVX-512. gemm's
+/// AVX-512 kernels were faster than the tile on every SD2-size layer (the autoencoder's
+/// 128 and 256 channels at full resolution, the UNet's 320 and more), and the tile was
+/// level with them or faster on the embedded model's layers of 16 to 128 channels
+/// (docs/measurements.md).
+const WIDE_TILE_MAX_CHANNELS_AVX512: usize = 128;
+
+/// The AVX2 tile that runs `s` where the CPU has AVX2 + FMA: the narrow tile for 3x3
+/// kernels at stride 1 up to 8 output channels; the wide one above, for 3x3 kernels at
+/// stride 1 or 2 and unpadded 1x1 ones, where every input channel's rows fit the cache or
+/// the rows are long ([`WIDE_TILE_MIN_CHUNKED_COLUMNS`]).
+fn avx2_tile(s: ConvShape) -> Option<SimdTile> {
     let wp = s.width.div_ceil(8) * 8 + 2;
     let fits = channels_in_cache(s, wp) >= s.cin;
     #[cfg(target_arch = "x86_64")]
@@ -1189,14 +1226,17 @@ mod tests {
             let x = values(s.batch * cin * h * w, 1);
             let weight = values(cout * cin * kernel * kernel, 2);
             let bias = values(cout, 3);
-            let ours = conv2d(&x, &weight, Some(&bias), s);
             let want = reference_conv(&x, &weight, &bias, s);
-            let worst = ours
-                .iter()
-                .zip(&want)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0f32, f32::max);
-            assert!(worst < 1e-3, "{s:?}: worst difference {worst}");
+            // The route this CPU picks, and the AVX2 tile also where AVX-512 hands it to gemm.
+            for tile in [simd_tile(s), avx2_tile(s)] {
+                let ours = conv2d_in(&x, &weight, Some(&bias), s, tile);
+                let worst = ours
+                    .iter()
+                    .zip(&want)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0f32, f32::max);
+                assert!(worst < 1e-3, "{s:?} in {tile:?}: worst difference {worst}");
+            }
         }
     }
 
