@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use candle_core::Device;
 use didsee_model::folder::ModelSource;
-use didsee_model::{DidSee, FrameInput, LoadOptions};
+use didsee_model::{DidSee, FrameInput, LoadOptions, Precision};
 use didsee_proto::{ColorEncoding, DepthRange};
 use tracing::{info, warn};
 
@@ -48,6 +48,14 @@ pub fn device(name: Option<&str>) -> Result<Device, BackendError> {
     }
 }
 
+/// The precision of `--dtype`: `f32` (the default) or `bf16`.
+pub fn precision(name: Option<&str>) -> Result<Precision, BackendError> {
+    let name = name.unwrap_or("f32");
+    Precision::parse(name).ok_or_else(|| {
+        BackendError::Failed(format!("--dtype {name}: allowed {}", Precision::NAMES))
+    })
+}
+
 impl ModelBackend {
     /// The model of `--model DIR`, or the embedded default without it.
     pub fn load(spec: &BackendSpec) -> Result<Self, BackendError> {
@@ -68,6 +76,7 @@ impl ModelBackend {
         };
         let t = Instant::now();
         let device = device(spec.device.as_deref())?;
+        let precision = precision(spec.dtype.as_deref())?;
         let (source, name) = match &spec.model {
             Some(dir) => (ModelSource::Dir(dir), format!("didsee ({})", dir.display())),
             None => (
@@ -75,9 +84,15 @@ impl ModelBackend {
                 "didsee (embedded default model)".to_string(),
             ),
         };
-        let model = DidSee::load_from(source, &device, &options, None)
+        let mut model = DidSee::load_from(source, &device, &options, None)
             .map_err(|e| BackendError::Failed(format!("loading {name}: {e}")))?;
-        info!(model = %name, secs = t.elapsed().as_secs_f32(), "model loaded");
+        model.set_precision(precision).map_err(|e| {
+            BackendError::Failed(format!(
+                "--dtype {}: {e}; allowed here: f32",
+                precision.name()
+            ))
+        })?;
+        info!(model = %name, dtype = precision.name(), secs = t.elapsed().as_secs_f32(), "model loaded");
         if model.class_refiner.is_some() && spec.fusion.class_margin != 0.0 {
             warn!(
                 model = %name,
@@ -335,6 +350,35 @@ mod tests {
             out.depth_m
         };
         (run(&raw), run(&filled))
+    }
+
+    #[test]
+    fn dtype_takes_f32_or_bf16_where_the_cpu_has_it_and_names_the_flag_otherwise() {
+        assert_eq!(precision(None).unwrap(), Precision::F32);
+        let unknown = precision(Some("f16")).unwrap_err().to_string();
+        assert!(
+            unknown.contains("--dtype f16") && unknown.contains("f32, bf16"),
+            "{unknown}"
+        );
+        let loaded = ModelBackend::load(&BackendSpec {
+            name: "didsee".into(),
+            dtype: Some("bf16".into()),
+            ..Default::default()
+        });
+        match loaded {
+            Ok(backend) => {
+                assert!(didsee_model::bf16::native_bf16());
+                assert_eq!(backend.model().precision(), Precision::Bf16);
+            }
+            Err(e) => {
+                assert!(!didsee_model::bf16::native_bf16());
+                let e = e.to_string();
+                assert!(
+                    e.contains("--dtype bf16") && e.contains("AVX512-BF16"),
+                    "{e}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -19,6 +19,8 @@ pub struct BackendSpec {
     pub schedule: Option<String>,
     /// `cpu` or `cuda`.
     pub device: Option<String>,
+    /// `f32` or `bf16` (matrix products in bf16, on CPUs with AVX512-BF16); `None` = f32.
+    pub dtype: Option<String>,
     /// How `didsee` fuses its depth with the sensor's.
     pub fusion: crate::fusion::FusionSettings,
 }

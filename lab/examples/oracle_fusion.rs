@@ -51,6 +51,7 @@ fn main() -> Result<()> {
         model_dir.as_deref(),
         None,
         None,
+        None,
         FusionSettings::default(),
     )?;
     let dataset = datasets::open("synthetic", &data, &datasets::OpenOptions::default())?;

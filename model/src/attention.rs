@@ -1,8 +1,10 @@
 //! Attention: multi-head (self, text cross, and DidSee's cross-task joint self-attention), the
 //! transformer block and the spatial transformer of the UNet, and the VAE's attention block.
 
-use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{linear, linear_no_bias, Linear, VarBuilder};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::bf16_layers::{linear, linear_no_bias, Linear};
 
 use crate::blocks::conv1x1;
 use crate::error::Result;
@@ -170,7 +172,7 @@ impl Attention {
         let out = attend(&q, &k, &v, self.scale, rows)?; // [B, H, N, D]
         let (b, h, n, d) = out.dims4()?;
         let out = out.transpose(1, 2)?.reshape((b, n, h * d))?;
-        Ok(self.to_out.forward(&out)?)
+        self.to_out.forward(&out)
     }
 }
 
@@ -191,7 +193,7 @@ impl FeedForward {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(self.out.forward(&geglu(&self.proj.forward(x)?)?)?)
+        self.out.forward(&geglu(&self.proj.forward(x)?)?)
     }
 }
 

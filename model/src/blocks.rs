@@ -1,7 +1,9 @@
 //! Convolutional building blocks shared by the UNet and the VAE.
 
-use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{linear, Conv2dConfig, Linear, VarBuilder};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{Conv2dConfig, VarBuilder};
+
+use crate::bf16_layers::{linear, Linear};
 
 use crate::kernels;
 use crate::layers::{conv2d, group_norm, with_values, Conv2d, GroupNorm};

@@ -19,6 +19,8 @@ pub enum ModelError {
     Candle(candle_core::Error),
     #[error("interrupted: the prediction was stopped before it finished")]
     Interrupted,
+    #[error(transparent)]
+    Bf16(#[from] crate::bf16::Bf16Error),
 }
 
 pub type Result<T> = std::result::Result<T, ModelError>;

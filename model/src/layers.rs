@@ -19,6 +19,7 @@ use candle_nn::{Conv2dConfig, VarBuilder};
 
 use crate::error::Result;
 use crate::kernels::{self, ConvShape};
+use crate::precision::{self, Precision};
 
 /// A contiguous f32 copy of a CPU tensor's values (cheap next to the kernels that read it).
 pub(crate) fn values(t: &Tensor) -> Result<Vec<f32>> {
@@ -52,6 +53,8 @@ pub struct Conv2d {
     /// gemm of small layers ([`FOLD_BIAS_MAX_WEIGHTS`]), built on first use. Only inference
     /// takes that path, where the weight is an untracked (immutable) tensor.
     im2col_weight: std::sync::OnceLock<Tensor>,
+    /// The weight as `[Cout, Cin*k*k]` in bf16, for a bf16 pass ([`crate::bf16_layers`]).
+    bf16_weight: std::sync::OnceLock<crate::bf16::Bf16Rows>,
 }
 
 impl Conv2d {
@@ -61,6 +64,7 @@ impl Conv2d {
             bias,
             config,
             im2col_weight: std::sync::OnceLock::new(),
+            bf16_weight: std::sync::OnceLock::new(),
         }
     }
 
@@ -128,10 +132,14 @@ impl Conv2d {
                 },
             )?);
         }
+        let pointwise = kh == 1 && c.stride == 1 && c.padding == 0;
+        if plain && !training && (kh > 1 || pointwise) && precision::current() == Precision::Bf16 {
+            return self.forward_bf16(x);
+        }
         if plain && !training && kh > 1 {
             return self.forward_im2col(x);
         }
-        if plain && !training && kh == 1 && c.stride == 1 && c.padding == 0 {
+        if plain && !training && pointwise {
             return self.forward_pointwise(x);
         }
         let y = x.conv2d(&self.weight, c.padding, c.stride, c.dilation, c.groups)?;
@@ -202,6 +210,32 @@ impl Conv2d {
             _ => y,
         };
         Ok(y.reshape((b, cout, ho, wo))?)
+    }
+
+    /// Inference in a bf16 pass of a layer that would otherwise run im2col + gemm or a 1x1
+    /// gemm ([`crate::bf16_layers::conv2d`]).
+    fn forward_bf16(&self, x: &Tensor) -> Result<Tensor> {
+        let (cout, cin, k, _) = self.weight.dims4()?;
+        let (b, _, h, w) = x.dims4()?;
+        let shape = ConvShape {
+            batch: b,
+            cin,
+            cout,
+            height: h,
+            width: w,
+            kernel: k,
+            stride: self.config.stride,
+            padding: self.config.padding,
+        };
+        let weight = match self.bf16_weight.get() {
+            Some(w) => w,
+            None => {
+                let built = crate::bf16::Bf16Rows::new(&values(&self.weight)?, cout, cin * k * k);
+                self.bf16_weight.get_or_init(|| built)
+            }
+        };
+        let bias = self.bias.as_ref().map(values).transpose()?;
+        crate::bf16_layers::conv2d(x, weight, bias.as_deref(), shape)
     }
 
     /// Inference of a 1x1 convolution: the input planes are already the gemm's columns, so

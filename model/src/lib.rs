@@ -6,6 +6,8 @@
 //! [`folder`]). Nothing about sizes is hard-coded. This crate knows nothing about daemons.
 
 pub mod attention;
+pub mod bf16;
+pub mod bf16_layers;
 pub mod blocks;
 pub mod class_refiner;
 pub mod clip;
@@ -20,6 +22,7 @@ pub mod kernels;
 pub mod layers;
 pub mod memory;
 pub mod pipeline;
+pub mod precision;
 pub mod schedule;
 pub mod sd2;
 pub mod small;
@@ -30,3 +33,4 @@ pub mod vae;
 pub use error::{ModelError, Result};
 pub use interrupt::Interrupt;
 pub use pipeline::{DidSee, FrameInput, FrameOutput, LoadOptions, StageTimes};
+pub use precision::Precision;

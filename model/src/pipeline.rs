@@ -5,6 +5,8 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use candle_core::{DType, Device, Tensor};
+
+use crate::precision::Precision;
 use candle_nn::{VarBuilder, VarMap};
 
 use crate::attention::SelfAttentionMode;
@@ -101,6 +103,8 @@ pub struct DidSee {
     vae_weights: std::collections::HashMap<String, Tensor>,
     steps: usize,
     device: Device,
+    /// The precision of the matrix products ([`crate::precision`]); f32 unless set.
+    precision: Precision,
 }
 
 impl DidSee {
@@ -265,6 +269,7 @@ impl DidSee {
             vae_weights: Default::default(),
             steps,
             device,
+            precision: Precision::F32,
         })
     }
 
@@ -284,6 +289,27 @@ impl DidSee {
 
     pub fn device(&self) -> &Device {
         &self.device
+    }
+
+    /// Runs the matrix products of every prediction in `precision`. bf16 needs a CPU with
+    /// AVX512-BF16 and the CPU device; the error says why it cannot be had.
+    pub fn set_precision(&mut self, precision: Precision) -> Result<()> {
+        if precision == Precision::Bf16 {
+            if !self.device.is_cpu() {
+                return Err(ModelError::Invalid(
+                    "bf16 runs on the CPU only (this model is on a GPU); allowed there: f32".into(),
+                ));
+            }
+            if !crate::bf16::native_bf16() {
+                return Err(crate::bf16::Bf16Error::NoNativeBf16.into());
+            }
+        }
+        self.precision = precision;
+        Ok(())
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     /// Makes `interrupt` stop a running [`DidSee::predict`] (with [`ModelError::Interrupted`])
@@ -403,6 +429,17 @@ impl DidSee {
     /// Preprocess, encode, denoise and decode: the frames' own pixels of the model's input
     /// images and of its decoded outputs.
     fn run(
+        &self,
+        frames: &[FrameInput<'_>],
+        want_semantic: bool,
+        times: &mut StageTimes,
+    ) -> Result<Run> {
+        crate::precision::scoped(self.precision, || {
+            self.run_in_precision(frames, want_semantic, times)
+        })
+    }
+
+    fn run_in_precision(
         &self,
         frames: &[FrameInput<'_>],
         want_semantic: bool,

@@ -119,13 +119,15 @@ impl Predictor for Daemon {
 }
 
 /// Builds the in-process backend `name` (`NAME:model` for its unfused output); `model` is the
-/// model backend's folder, `device` where it runs, `steps` its inference steps and `fusion`
+/// model backend's folder, `device` where it runs, `dtype` its precision, `steps` its inference
+/// steps and `fusion`
 /// how its fused output is made. Every
 /// in-process method of `didsee eval` is built here.
 pub fn in_process(
     name: &str,
     model: Option<&Path>,
     device: Option<&str>,
+    dtype: Option<&str>,
     steps: Option<usize>,
     fusion: FusionSettings,
 ) -> Result<Box<dyn Predictor>, LabError> {
@@ -137,6 +139,7 @@ pub fn in_process(
         name: base.to_string(),
         model: model.map(Path::to_path_buf),
         device: device.map(str::to_string),
+        dtype: dtype.map(str::to_string),
         steps,
         fusion,
         ..Default::default()
@@ -197,7 +200,7 @@ mod tests {
 
     #[test]
     fn an_unknown_backend_is_named_once() {
-        let e = in_process("magic", None, None, None, FusionSettings::default())
+        let e = in_process("magic", None, None, None, None, FusionSettings::default())
             .err()
             .expect("refused")
             .to_string();

@@ -228,7 +228,7 @@ fn evaluate_counts_empty_masks_and_fill_beats_raw() {
     let out = tempfile::tempdir().unwrap();
     fixture::transcg(data.path()).unwrap();
     let ds = open("transcg", data.path(), &opts(None)).unwrap();
-    let mut methods = vec![in_process("fill", None, None, None, Default::default()).unwrap()];
+    let mut methods = vec![in_process("fill", None, None, None, None, Default::default()).unwrap()];
     let mut calls = 0;
     let r = evaluate(
         ds.as_ref(),

@@ -46,6 +46,10 @@ pub struct EvalArgs {
     /// Where the model backend runs: cpu or cuda.
     #[arg(long)]
     device: Option<String>,
+    /// Precision of the model backend's matrix products: f32 (default) or bf16 (needs a CPU
+    /// with AVX512-BF16).
+    #[arg(long)]
+    dtype: Option<String>,
     /// Inference steps of the model backend (trailing DDIM; default: 1, DidSee's single
     /// step). A model trained with `didsee train --objective diffusion` takes more.
     #[arg(long)]
@@ -164,6 +168,7 @@ fn methods(a: &EvalArgs) -> Result<Vec<Box<dyn Predictor>>> {
             name,
             model,
             a.device.as_deref(),
+            a.dtype.as_deref(),
             steps,
             a.fusion.settings(),
         )?);

@@ -28,6 +28,10 @@ pub struct BackendArgs {
     /// cpu, or cuda (needs a binary built with --features cuda).
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Precision of the model's matrix products: f32, or bf16 (bf16 operands, f32 sums; needs
+    /// a CPU with AVX512-BF16). The embedded model's layers mostly run in f32 either way.
+    #[arg(long, default_value = "f32")]
+    pub dtype: String,
     #[command(flatten)]
     pub fusion: FusionArgs,
 }
@@ -40,6 +44,7 @@ impl BackendArgs {
             steps: self.steps,
             schedule: self.schedule.clone(),
             device: Some(self.device.clone()),
+            dtype: Some(self.dtype.clone()),
             fusion: self.fusion.settings(),
         }
     }

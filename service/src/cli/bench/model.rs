@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Result};
 use candle_core::Device;
 use clap::Args;
-use didsee_model::{DidSee, FrameInput, LoadOptions};
+use didsee_model::{DidSee, FrameInput, LoadOptions, Precision};
 
 #[derive(Args, Debug)]
 pub struct ModelArgs {
@@ -41,6 +41,10 @@ pub struct ModelArgs {
     /// fail when the depth differs by more than 1e-4 of the range.
     #[arg(long, conflicts_with = "random_sd2")]
     compare_cpu: bool,
+    /// Precision of the matrix products: f32, or bf16 (needs a CPU with AVX512-BF16). With
+    /// bf16 the same frame also runs once in f32, and the largest depth difference is printed.
+    #[arg(long, default_value = "f32")]
+    dtype: String,
 }
 
 /// The model of the arguments on `device`, and its name for the report.
@@ -89,16 +93,21 @@ pub fn run(a: ModelArgs) -> Result<()> {
     }
     let device = didsee_backends::model::device(Some(&a.device))?;
     let t = Instant::now();
-    let (model, name) = load(&a, &device)?;
+    let precision = didsee_backends::model::precision(Some(&a.dtype))?;
+    let (mut model, name) = load(&a, &device)?;
+    model
+        .set_precision(precision)
+        .map_err(|e| anyhow::anyhow!("--dtype {}: {e}; allowed here: f32", a.dtype))?;
     println!(
         "model: {name} (built in {:.1} s)",
         t.elapsed().as_secs_f64()
     );
     println!(
-        "input: {}x{} RGB-D, 1 step, {}, {} CPU threads",
+        "input: {}x{} RGB-D, 1 step, {}, {}, {} CPU threads",
         a.width,
         a.height,
         a.device,
+        precision.name(),
         rayon_threads()
     );
     let batches = if a.batch.is_empty() {
@@ -146,11 +155,46 @@ pub fn run(a: ModelArgs) -> Result<()> {
     if a.compare_cpu {
         compare_with_cpu(&a, &model, &frame)?;
     }
+    if precision != Precision::F32 {
+        compare_with_f32(&mut model, &frame)?;
+    }
     match peak_rss_kb() {
         Some(kb) => println!("peak RSS of this process: {kb} kB"),
         None => println!("peak RSS of this process: unknown (no /proc/self/status)"),
     }
     Ok(())
+}
+
+/// `frame` through `model` in its precision and in f32: the largest depth difference.
+fn compare_with_f32(model: &mut DidSee, frame: &FrameInput) -> Result<()> {
+    let precision = model.precision();
+    let (low, _) = model.predict(std::slice::from_ref(frame), false)?;
+    model.set_precision(Precision::F32)?;
+    let (full, _) = model.predict(std::slice::from_ref(frame), false)?;
+    model.set_precision(precision)?;
+    let (Some(low), Some(full)) = (low.first(), full.first()) else {
+        bail!("the model returned no frame");
+    };
+    let worst = largest_difference(&low.depth_m, &full.depth_m);
+    println!(
+        "{} against f32: largest depth difference {worst:.2e} m ({:.2e} of the {RANGE_M} m range) over {} pixels",
+        precision.name(),
+        worst / RANGE_M,
+        low.depth_m.len()
+    );
+    Ok(())
+}
+
+/// The largest absolute difference of two depth maps (NaN on one side only: infinite).
+fn largest_difference(x: &[f32], y: &[f32]) -> f32 {
+    x.iter()
+        .zip(y)
+        .map(|(x, y)| match (x.is_nan(), y.is_nan()) {
+            (false, false) => (x - y).abs(),
+            (true, true) => 0.0,
+            _ => f32::INFINITY,
+        })
+        .fold(0f32, f32::max)
 }
 
 /// `--compare-cpu`: `frame` through `model` and through the same model on the CPU.
@@ -161,16 +205,7 @@ fn compare_with_cpu(a: &ModelArgs, model: &DidSee, frame: &FrameInput) -> Result
     let (Some(here), Some(cpu)) = (device_out.first(), cpu_out.first()) else {
         bail!("the model returned no frame");
     };
-    let worst = here
-        .depth_m
-        .iter()
-        .zip(&cpu.depth_m)
-        .map(|(x, y)| match (x.is_nan(), y.is_nan()) {
-            (false, false) => (x - y).abs(),
-            (true, true) => 0.0,
-            _ => f32::INFINITY,
-        })
-        .fold(0f32, f32::max);
+    let worst = largest_difference(&here.depth_m, &cpu.depth_m);
     let classes = match (&here.class_map, &cpu.class_map) {
         (Some(x), Some(y)) => x.iter().zip(y).filter(|(x, y)| x != y).count(),
         _ => 0,
