@@ -231,7 +231,7 @@ mod tests {
 
     /// The bf16 pass against the f32 one: within bf16's rounding of the operands (8
     /// significant bits), and the f32 result outside a bf16 pass and where a gradient is
-    /// recorded.
+    /// recorded. Without AVX512-BF16 the bf16 pass refuses.
     #[test]
     fn a_linear_layer_in_a_bf16_pass_stays_within_bf16_rounding() {
         let cpu = &Device::Cpu;
@@ -239,7 +239,31 @@ mod tests {
         let layer = Linear::new(weight, Some(Tensor::randn(0f32, 1.0, 45, cpu).unwrap()));
         let x = Tensor::randn(0f32, 1.0, (2, 9, 70), &Device::Cpu).unwrap();
         let want = layer.forward(&x).unwrap();
-        let got = precision::scoped(Precision::Bf16, || layer.forward(&x).unwrap());
+        // A gradient-recording input takes candle's f32 product, on any CPU.
+        let var = candle_core::Var::from_tensor(&x).unwrap();
+        let tracked = precision::scoped(Precision::Bf16, || layer.forward(var.as_tensor()));
+        let same = (&tracked.unwrap() - &want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap();
+        assert_eq!(same.max(0).unwrap().to_scalar::<f32>().unwrap(), 0.0);
+
+        let got = precision::scoped(Precision::Bf16, || layer.forward(&x));
+        if !bf16::native_bf16() {
+            assert!(
+                matches!(
+                    got,
+                    Err(crate::error::ModelError::Bf16(
+                        bf16::Bf16Error::NoNativeBf16
+                    ))
+                ),
+                "{got:?}"
+            );
+            return;
+        }
+        let got = got.unwrap();
         let worst = (&got - &want)
             .unwrap()
             .abs()
@@ -253,19 +277,7 @@ mod tests {
         let scale = want.abs().unwrap().flatten_all().unwrap().max(0).unwrap();
         let scale = scale.to_scalar::<f32>().unwrap();
         assert_eq!(got.dims(), want.dims());
-        if bf16::native_bf16() {
-            assert!(worst > 0.0, "the bf16 pass ran in f32");
-            assert!(worst < 0.02 * scale, "worst {worst} of {scale}");
-        }
-        // A gradient-recording input takes candle's f32 product.
-        let var = candle_core::Var::from_tensor(&x).unwrap();
-        let tracked = precision::scoped(Precision::Bf16, || layer.forward(var.as_tensor()));
-        let same = (&tracked.unwrap() - &want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap();
-        assert_eq!(same.max(0).unwrap().to_scalar::<f32>().unwrap(), 0.0);
+        assert!(worst > 0.0, "the bf16 pass ran in f32");
+        assert!(worst < 0.02 * scale, "worst {worst} of {scale}");
     }
 }
