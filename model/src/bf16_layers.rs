@@ -187,11 +187,7 @@ mod tests {
         if !bf16::native_bf16() {
             return;
         }
-        let values = |n: usize, seed: usize| -> Vec<f32> {
-            (0..n)
-                .map(|i| (((i * 7919 + seed * 104_729) % 2001) as f32 / 1000.0) - 1.0)
-                .collect()
-        };
+        let values = crate::test_util::pattern;
         for (cin, cout, h, w, kernel, stride, padding) in [
             (5, 14, 9, 37, 3, 1, 1),
             (7, 13, 10, 40, 3, 2, 1),
@@ -242,13 +238,7 @@ mod tests {
         // A gradient-recording input takes candle's f32 product, on any CPU.
         let var = candle_core::Var::from_tensor(&x).unwrap();
         let tracked = precision::scoped(Precision::Bf16, || layer.forward(var.as_tensor()));
-        let same = (&tracked.unwrap() - &want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap();
-        assert_eq!(same.max(0).unwrap().to_scalar::<f32>().unwrap(), 0.0);
+        assert_eq!(crate::test_util::max_abs(&tracked.unwrap(), &want), 0.0);
 
         let got = precision::scoped(Precision::Bf16, || layer.forward(&x));
         if !bf16::native_bf16() {
@@ -264,16 +254,7 @@ mod tests {
             return;
         }
         let got = got.unwrap();
-        let worst = (&got - &want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let worst = crate::test_util::max_abs(&got, &want);
         let scale = want.abs().unwrap().flatten_all().unwrap().max(0).unwrap();
         let scale = scale.to_scalar::<f32>().unwrap();
         assert_eq!(got.dims(), want.dims());

@@ -1196,11 +1196,7 @@ mod tests {
     /// columns past a whole tile (the one-vector tile).
     #[test]
     fn convolution_in_input_channel_chunks_matches_its_definition() {
-        let values = |n: usize, seed: usize| -> Vec<f32> {
-            (0..n)
-                .map(|i| (((i * 7919 + seed * 104_729) % 2001) as f32 / 1000.0) - 1.0)
-                .collect()
-        };
+        let values = crate::test_util::pattern;
         for (cin, cout, h, w, kernel, stride, padding) in [
             (50, 16, 3, 990, 3, 1, 1),
             (50, 9, 4, 1001, 3, 2, 1),

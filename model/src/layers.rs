@@ -158,21 +158,33 @@ impl Conv2d {
 const FOLD_BIAS_MAX_WEIGHTS: usize = 1 << 16;
 
 impl Conv2d {
+    /// The geometry of this layer on input `x` (`[B, C, H, W]`).
+    fn shape_for(&self, x: &Tensor) -> Result<ConvShape> {
+        let (cout, cin, kernel, _) = self.weight.dims4()?;
+        let (batch, _, height, width) = x.dims4()?;
+        Ok(ConvShape {
+            batch,
+            cin,
+            cout,
+            height,
+            width,
+            kernel,
+            stride: self.config.stride,
+            padding: self.config.padding,
+        })
+    }
+
     /// Inference: [`kernels::im2col`] and one gemm per sample, the bias folded into it for
     /// small layers ([`FOLD_BIAS_MAX_WEIGHTS`]).
     fn forward_im2col(&self, x: &Tensor) -> Result<Tensor> {
-        let (cout, cin, k, _) = self.weight.dims4()?;
-        let (b, _, h, w) = x.dims4()?;
-        let shape = ConvShape {
+        let shape = self.shape_for(x)?;
+        let ConvShape {
             batch: b,
             cin,
             cout,
-            height: h,
-            width: w,
             kernel: k,
-            stride: self.config.stride,
-            padding: self.config.padding,
-        };
+            ..
+        } = shape;
         let (ho, wo) = shape.out_size();
         let taps = cin * k * k;
         if b * taps * ho * wo > IM2COL_BAND_VALUES {
@@ -215,18 +227,8 @@ impl Conv2d {
     /// Inference in a bf16 pass of a layer that would otherwise run im2col + gemm or a 1x1
     /// gemm ([`crate::bf16_layers::conv2d`]).
     fn forward_bf16(&self, x: &Tensor) -> Result<Tensor> {
-        let (cout, cin, k, _) = self.weight.dims4()?;
-        let (b, _, h, w) = x.dims4()?;
-        let shape = ConvShape {
-            batch: b,
-            cin,
-            cout,
-            height: h,
-            width: w,
-            kernel: k,
-            stride: self.config.stride,
-            padding: self.config.padding,
-        };
+        let shape = self.shape_for(x)?;
+        let (cout, cin, k) = (shape.cout, shape.cin, shape.kernel);
         let weight = match self.bf16_weight.get() {
             Some(w) => w,
             None => {
@@ -664,6 +666,7 @@ pub fn softmax_scaled_last_dim(x: &Tensor, scale: f64) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::test_util::max_abs;
     use candle_nn::VarMap;
 
     #[test]
@@ -700,19 +703,6 @@ mod tests {
             let err = max_abs(&fused, &reference);
             assert!(err < 1e-5, "half {half}: max abs error {err}");
         }
-    }
-
-    fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar()
-            .unwrap()
     }
 
     /// Our `Conv2d::forward` (bias included) against candle's convolution plus a bias add, for

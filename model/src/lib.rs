@@ -30,6 +30,9 @@ pub mod train;
 pub mod unet;
 pub mod vae;
 
+#[cfg(test)]
+mod test_util;
+
 pub use error::{ModelError, Result};
 pub use interrupt::Interrupt;
 pub use pipeline::{DidSee, FrameInput, FrameOutput, LoadOptions, StageTimes};
