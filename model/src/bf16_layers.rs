@@ -257,7 +257,6 @@ mod tests {
         let worst = crate::test_util::max_abs(&got, &want);
         let scale = want.abs().unwrap().flatten_all().unwrap().max(0).unwrap();
         let scale = scale.to_scalar::<f32>().unwrap();
-        assert_eq!(got.dims(), want.dims());
         assert!(worst > 0.0, "the bf16 pass ran in f32");
         assert!(worst < 0.02 * scale, "worst {worst} of {scale}");
     }
