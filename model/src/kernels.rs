@@ -417,6 +417,14 @@ fn avx2_tile(s: ConvShape) -> Option<SimdTile> {
     None
 }
 
+/// Whether the CPU has AVX-512 (whose gemm kernels take the wide layers, [`simd_tile`]).
+pub fn has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return V4::try_new().is_some();
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
 /// Whether [`conv2d`] runs `s` in the wide AVX2 tile ([`simd_tile`]), which makes the direct
 /// kernel faster than im2col + gemm for layers of many channels.
 pub fn has_wide_tile(s: ConvShape) -> bool {

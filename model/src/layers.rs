@@ -20,6 +20,7 @@ use candle_nn::{Conv2dConfig, VarBuilder};
 use crate::error::Result;
 use crate::kernels::{self, ConvShape};
 use crate::precision::{self, Precision};
+use crate::winograd;
 
 /// A contiguous f32 copy of a CPU tensor's values (cheap next to the kernels that read it).
 pub(crate) fn values(t: &Tensor) -> Result<Vec<f32>> {
@@ -109,6 +110,13 @@ impl Conv2d {
             && c.dilation == 1
             && h + 2 * c.padding >= kh
             && w + 2 * c.padding >= kw;
+        if plain
+            && !training
+            && precision::current() == Precision::F32
+            && winograd_pays(self.shape_for(x)?)
+        {
+            return self.forward_winograd(x);
+        }
         let direct = plain
             && if training {
                 taps <= 32 * 9
@@ -148,6 +156,28 @@ impl Conv2d {
             None => y,
         })
     }
+}
+
+/// Values of the transformed input of one band of a Winograd convolution at most (16 MiB).
+const WINOGRAD_BAND_VALUES: usize = 1 << 22;
+
+/// Whether inference runs `s` in Winograd's F(2x2, 3x3) form: 3x3 layers of at least 128
+/// channels each way and 256 tiles that would otherwise go to im2col + gemm, on a CPU without
+/// AVX-512. On the AMD AVX2 VM of docs/measurements.md ("Winograd convolutions") it ran
+/// SD2's autoencoder layers of 128 to 512 channels at 1/2 to 1/8 resolution 1.1-1.9x faster
+/// than im2col + gemm, lost to gemm below about 100 tiles (the weights' transform and
+/// packing then cost what the products save) and to the wide AVX2 tile on the layers that
+/// take it. gemm's AVX-512 kernels were not measured against it.
+fn winograd_pays(s: ConvShape) -> bool {
+    let (nty, ntx) = winograd::tiles(s.height, s.width);
+    s.kernel == 3
+        && s.stride == 1
+        && s.padding == 1
+        && s.cin >= 128
+        && s.cout >= 128
+        && nty * ntx >= 256
+        && !kernels::has_wide_tile(s)
+        && !kernels::has_avx512()
 }
 
 /// Weights of a convolution up to which inference folds the bias into the im2col gemm (a
@@ -222,6 +252,66 @@ impl Conv2d {
             _ => y,
         };
         Ok(y.reshape((b, cout, ho, wo))?)
+    }
+
+    /// Inference of a 3x3 convolution at stride 1 in Winograd's F(2x2, 3x3) form
+    /// ([`crate::winograd`]), in bands of tile rows whose transformed input stays within
+    /// [`WINOGRAD_BAND_VALUES`].
+    fn forward_winograd(&self, x: &Tensor) -> Result<Tensor> {
+        let s = self.shape_for(x)?;
+        let (nty, ntx) = winograd::tiles(s.height, s.width);
+        let per_row = 16 * s.cin.max(s.cout) * ntx;
+        let band_rows = (WINOGRAD_BAND_VALUES / per_row.max(1)).clamp(1, nty.max(1));
+        self.forward_winograd_bands(x, s, band_rows)
+    }
+
+    /// [`Self::forward_winograd`] in bands of `band_rows` tile rows: per band, the
+    /// transformed input, one batched gemm (16 products) against the transformed weights and
+    /// the output transform into its place in the output. The weights are transformed per
+    /// call: kept, they would add 16/9 of the weights' memory.
+    fn forward_winograd_bands(&self, x: &Tensor, s: ConvShape, band_rows: usize) -> Result<Tensor> {
+        let (h, w) = (s.height, s.width);
+        let (nty, ntx) = winograd::tiles(h, w);
+        let u = Tensor::from_vec(
+            with_values(&self.weight, |g| {
+                winograd::transform_weights(g, s.cout, s.cin)
+            })?,
+            (16, s.cout, s.cin),
+            x.device(),
+        )?;
+        let bias = match &self.bias {
+            Some(b) => values(b)?,
+            None => vec![0.0; s.cout],
+        };
+        let (plane_in, plane_out) = (s.cin * h * w, s.cout * h * w);
+        let mut out = vec![0f32; s.batch * plane_out];
+        for sample in 0..s.batch {
+            let (xp, hp, wp) = with_values(x, |x| {
+                winograd::padded_input(&x[sample * plane_in..][..plane_in], s.cin, h, w)
+            })?;
+            let mut ty = 0;
+            while ty < nty {
+                let rows = ty..(ty + band_rows.max(1)).min(nty);
+                let v = Tensor::from_vec(
+                    winograd::transform_input(&xp, s.cin, (hp, wp), rows.clone(), ntx),
+                    (16, s.cin, rows.len() * ntx),
+                    x.device(),
+                )?;
+                with_values(&u.matmul(&v)?, |m| {
+                    winograd::transform_output(
+                        m,
+                        s.cout,
+                        rows.clone(),
+                        ntx,
+                        (h, w),
+                        &bias,
+                        &mut out[sample * plane_out..][..plane_out],
+                    )
+                })?;
+                ty = rows.end;
+            }
+        }
+        Ok(Tensor::from_vec(out, (s.batch, s.cout, h, w), x.device())?)
     }
 
     /// Inference in a bf16 pass of a layer that would otherwise run im2col + gemm or a 1x1
@@ -815,6 +905,18 @@ mod tests {
         );
         const { assert!(96 * 96 * 9 > FOLD_BIAS_MAX_WEIGHTS) };
         assert_conv_runs_like_candle(96, 96, &[(3, 1, 1, 6, 5), (3, 2, 1, 7, 6)], &im2col);
+    }
+
+    /// Winograd's F(2x2, 3x3) at odd and even sizes, in one band and in bands of two tile
+    /// rows (the last one short), with and without a bias.
+    #[test]
+    fn winograd_convolution_matches_candle() {
+        let cases = [(3, 1, 1, 9, 7), (3, 1, 1, 10, 12)];
+        assert_conv_runs_like_candle(24, 10, &cases, &|c, x| c.forward_winograd(x).unwrap());
+        assert_conv_runs_like_candle(24, 10, &cases, &|c, x| {
+            let shape = c.shape_for(x).unwrap();
+            c.forward_winograd_bands(x, shape, 2).unwrap()
+        });
     }
 
     /// 1x1 convolutions off the direct kernel's routes are one gemm per sample; a strided

@@ -29,6 +29,7 @@ pub mod small;
 pub mod train;
 pub mod unet;
 pub mod vae;
+pub mod winograd;
 
 #[cfg(test)]
 mod test_util;
