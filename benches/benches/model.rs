@@ -37,10 +37,11 @@ fn kernels(c: &mut Criterion) {
             |b| b.iter(|| conv2d(black_box(&x), &weight, None, s)),
         );
     }
-    // SD2-size layers (im2col + gemm): the autoencoder's 128 channels at 320x240 and the
-    // UNet's 320 channels at 1/8 of a 640x480 frame.
+    // SD2-size layers: the autoencoder's 128 channels at 320x240 and 256 at 1/2 of it (on a
+    // CPU with AVX2 and without AVX-512: the wide tile and Winograd), and the UNet's 320
+    // channels at 1/8 of a 640x480 frame.
     group.sample_size(10);
-    for (channels, w, h) in [(128, 320, 240), (320, 80, 60)] {
+    for (channels, w, h) in [(128, 320, 240), (256, 160, 120), (320, 80, 60)] {
         let layer = Conv2d::new(
             Tensor::from_vec(
                 values(channels * channels * 9),
