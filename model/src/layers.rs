@@ -161,20 +161,22 @@ impl Conv2d {
 /// Values of the transformed input of one band of a Winograd convolution at most (16 MiB).
 const WINOGRAD_BAND_VALUES: usize = 1 << 22;
 
-/// Whether inference runs `s` in Winograd's F(2x2, 3x3) form: 3x3 layers of at least 128
-/// channels each way and 256 tiles that would otherwise go to im2col + gemm, on a CPU without
-/// AVX-512. On the AMD AVX2 VM of docs/measurements.md ("Winograd convolutions") it ran
-/// SD2's autoencoder layers of 128 to 512 channels at 1/2 to 1/8 resolution 1.1-1.9x faster
-/// than im2col + gemm, lost to gemm below about 100 tiles (the weights' transform and
-/// packing then cost what the products save) and to the wide AVX2 tile on the layers that
-/// take it. gemm's AVX-512 kernels were not measured against it.
+/// Whether inference runs `s` in Winograd's F(2x2, 3x3) form: 3x3 layers of 128 to 512
+/// channels each way and at least 256 tiles that would otherwise go to im2col + gemm, on a
+/// CPU without AVX-512. On the AMD AVX2 VM of docs/measurements.md ("Winograd
+/// convolutions") it ran SD2's autoencoder layers of 128 to 512 channels at 1/2 to 1/8
+/// resolution 1.1-1.9x faster than im2col + gemm, and lost to gemm below about 100 tiles
+/// (the weights' transform and packing then cost what the products save) and to the wide
+/// AVX2 tile on the layers that take it. Wider layers were not measured with enough tiles
+/// (the transformed weights of a 1280-channel one would take 105 MB per call), nor gemm's
+/// AVX-512 kernels against it.
 fn winograd_pays(s: ConvShape) -> bool {
     let (nty, ntx) = winograd::tiles(s.height, s.width);
     s.kernel == 3
         && s.stride == 1
         && s.padding == 1
-        && s.cin >= 128
-        && s.cout >= 128
+        && (128..=512).contains(&s.cin)
+        && (128..=512).contains(&s.cout)
         && nty * ntx >= 256
         && !kernels::has_wide_tile(s)
         && !kernels::has_avx512()
