@@ -6,7 +6,8 @@
 //!   passes (tested against candle's own): candle's im2col convolution and its composed
 //!   GroupNorm backward (strided reductions) were the slowest parts of both inference and
 //!   training here. Other convolutions with k > 1 run, in inference, this project's im2col and
-//!   one candle matmul per sample, and 1x1 convolutions that matmul on the input itself; in
+//!   one candle matmul per sample (wide 3x3 ones on a CPU without AVX-512: Winograd's F(2x2,
+//!   3x3), [`crate::winograd`]), and 1x1 convolutions that matmul on the input itself; in
 //!   training, candle's convolution.
 //! - LayerNorm: candle's fused kernel, softmax (CPU f32): this project's
 //!   ([`kernels::softmax_rows`]), when no tensor in the op tracks a gradient;
