@@ -21,7 +21,7 @@ use candle_nn::{Conv2dConfig, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
-use crate::layers::{conv2d, Conv2d};
+use crate::layers::{conv2d, silu, Conv2d};
 
 /// Channels the refiner reads per pixel, in this order: the decoded semantic image (3), the
 /// decoded depth (1, the mean of its three channels), the RGB frame (3) and the depth image
@@ -195,7 +195,7 @@ impl ClassRefiner {
         }
         let mut x = features.clone();
         for (i, layer) in self.layers.iter().enumerate() {
-            x = layer.forward(&x)?.silu()?;
+            x = silu(&layer.forward(&x)?)?;
             if i == 0 && !self.coarse.is_empty() {
                 x = Tensor::cat(&[&x, &self.context(&x)?], 1)?;
             }
@@ -212,7 +212,7 @@ impl ClassRefiner {
         let padded = x.pad_with_same(2, 0, ph - h)?.pad_with_same(3, 0, pw - w)?;
         let mut c = padded.avg_pool2d(f)?;
         for layer in &self.coarse {
-            c = layer.forward(&c)?.silu()?;
+            c = silu(&layer.forward(&c)?)?;
         }
         Ok(c.upsample_nearest2d(ph, pw)?
             .narrow(2, 0, h)?

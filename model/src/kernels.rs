@@ -842,6 +842,25 @@ pub(crate) fn sum8(xs: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>()
 }
 
+/// Values per parallel task of [`silu`].
+const SILU_CHUNK: usize = 1 << 14;
+
+/// SiLU of every value of `x`, in parallel chunks, in AVX2 registers where the CPU has them
+/// ([`affine_silu_simd`]) and with [`exp`] elsewhere. candle's SiLU calls libm's expf per
+/// element on one thread: 4.5 ms for one 16-channel map of 352x288 on the AMD AVX2 VM.
+pub fn silu(x: &[f32]) -> Vec<f32> {
+    let mut out = vec![0f32; x.len()];
+    out.par_chunks_mut(SILU_CHUNK)
+        .zip(x.par_chunks(SILU_CHUNK))
+        .for_each(|(o, x)| {
+            let done = affine_silu_simd(o, x, 1.0, 0.0);
+            for (y, &v) in o[done..].iter_mut().zip(&x[done..]) {
+                *y = v / (1.0 + exp(-v));
+            }
+        });
+    out
+}
+
 /// `o = silu(a * x + b)` over the whole 8-lane vectors of `x` in AVX2 registers, where the
 /// CPU has them (the vectorised loop over the scalar [`exp`] kept its separate products and
 /// sums); returns how many values it wrote (the rest are the caller's).

@@ -45,6 +45,17 @@ pub(crate) fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<
     Ok(f(&values(t)?))
 }
 
+/// SiLU: in inference on CPU f32 [`kernels::silu`] (vectorised, in parallel), candle's
+/// differentiable op otherwise.
+pub fn silu(x: &Tensor) -> Result<Tensor> {
+    let cpu_f32 = matches!(x.device(), Device::Cpu) && x.dtype() == DType::F32;
+    if !cpu_f32 || x.track_op() {
+        return Ok(x.silu()?);
+    }
+    let y = with_values(x, kernels::silu)?;
+    Ok(Tensor::from_vec(y, x.shape(), x.device())?)
+}
+
 /// 2-D convolution with a square kernel (`weight` [Cout, Cin, k, k]).
 #[derive(Debug, Clone)]
 pub struct Conv2d {
@@ -920,6 +931,26 @@ mod tests {
             let shape = c.shape_for(x).unwrap();
             c.forward_winograd_bands(x, shape, 2).unwrap()
         });
+    }
+
+    /// The inference SiLU against candle's, on a map whose length is not a multiple of the
+    /// vector width or of a task's chunk; with a gradient it stays candle's.
+    #[test]
+    fn inference_silu_matches_candle() {
+        let x = Tensor::randn(0f32, 4., (3, 5, 41, 53), &Device::Cpu).unwrap();
+        let e = max_abs(&silu(&x).unwrap(), &x.silu().unwrap());
+        assert!(e < 1e-5, "{e}");
+        let v = candle_core::Var::from_tensor(&x).unwrap();
+        let grads = silu(v.as_tensor())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert!(
+            grads.get(v.as_tensor()).is_some(),
+            "no gradient through silu"
+        );
     }
 
     /// 1x1 convolutions off the direct kernel's routes are one gemm per sample; a strided
