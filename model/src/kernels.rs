@@ -375,8 +375,7 @@ const WIDE_TILE_MIN_CHUNKED_COLUMNS: usize = 256;
 /// channels whose input rows all fit the cache; the others go to im2col + gemm.
 fn simd_tile(s: ConvShape) -> Option<SimdTile> {
     let tile = avx2_tile(s);
-    #[cfg(target_arch = "x86_64")]
-    if tile == Some(WIDE_TILE) && V4::try_new().is_some() {
+    if tile == Some(WIDE_TILE) && has_avx512() {
         let wp = s.width.div_ceil(8) * 8 + 2;
         let fits = channels_in_cache(s, wp) >= s.cin;
         if !fits || s.cin.max(s.cout) > WIDE_TILE_MAX_CHANNELS_AVX512 {
