@@ -632,6 +632,44 @@ fn a_publisher_started_before_the_daemon_with_other_settings() {
     drop((ready, frames));
 }
 
+/// One completed frame kept and two more buffered: `next_newest` drops the older buffered one
+/// to borrow the newer (the stream lends each subscriber two) instead of failing.
+#[test]
+fn a_kept_frame_does_not_stop_next_newest_skipping_to_the_newest() {
+    use didsee_client::{CompletedSubscriber, Frame, FramePublisher};
+
+    let service = unique_service("stream-kept");
+    let topic = format!("{service}/cam");
+    let _daemon = start_daemon(&service, &["--stream", &topic]);
+    let subscriber = CompletedSubscriber::new(&topic).unwrap();
+    let watcher = CompletedSubscriber::new(&topic).unwrap();
+    let mut camera = FramePublisher::new(&topic).unwrap();
+    let rgb = vec![90u8; 16 * 8 * 3];
+    let mut kept = None;
+    for seq in 1..=3u64 {
+        let depth = vec![700 + seq as u16; 16 * 8];
+        let mut frame = Frame::realsense(16, 8, &rgb, &depth, 0.001);
+        frame.frame_seq = seq;
+        camera.publish(&frame).unwrap();
+        // The watcher sees each completed frame, so the subscriber has it buffered too.
+        let seen = watcher.next_newest(Duration::from_secs(10)).unwrap();
+        assert_eq!(seen.map(|f| f.header().frame_seq), Some(seq));
+        if seq == 1 {
+            kept = subscriber.next_newest(Duration::from_secs(10)).unwrap();
+        }
+    }
+    let newest = subscriber
+        .next_newest(Duration::from_secs(10))
+        .unwrap()
+        .expect("a completed frame");
+    assert_eq!(newest.header().frame_seq, 3);
+    let kept = kept
+        .expect("the first completed frame")
+        .to_completed()
+        .unwrap();
+    assert_eq!(kept.depth_m[0], 701.0 * 0.001);
+}
+
 /// A stream service the daemon cannot use at all (another header type): the daemon exits with
 /// one message that names the setting and the document with the right ones.
 #[test]

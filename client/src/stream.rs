@@ -8,6 +8,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::ReceiveError;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 
@@ -135,13 +136,17 @@ impl CompletedSubscriber {
     pub fn next_newest(&self, timeout: Duration) -> Result<Option<CompletedFrame>, ClientError> {
         let deadline = Instant::now() + timeout;
         loop {
-            let mut newest = None;
-            while let Some(sample) = self
-                .subscriber
-                .receive()
-                .map_err(|e| ClientError::transport("completed receive", e))?
-            {
-                newest = Some(sample);
+            let mut newest: Option<Sample<Ipc, [u8], ResponseHeader>> = None;
+            loop {
+                match self.subscriber.receive() {
+                    Ok(Some(sample)) => newest = Some(sample),
+                    Ok(None) => break,
+                    // The older frame this loop still holds is the borrow in the way: drop it
+                    // and take the newer one, rather than failing a caller that holds fewer
+                    // frames than the stream lends.
+                    Err(ReceiveError::ExceedsMaxBorrows) if newest.is_some() => newest = None,
+                    Err(e) => return Err(ClientError::transport("completed receive", e)),
+                }
             }
             if let Some(sample) = newest {
                 return Ok(Some(CompletedFrame { sample }));

@@ -179,7 +179,19 @@ class CompletedSubscriber:
         deadline = time.perf_counter() + timeout
         while True:
             newest = None
-            while (sample := self._receive()) is not None:
+            while True:
+                try:
+                    sample = self._receive()
+                except TooManyAnswersHeld:
+                    if newest is None:
+                        raise
+                    # The older frame this loop holds is the borrow in the way: drop it and
+                    # take the newer one (the caller holds fewer than the stream lends).
+                    newest.delete()
+                    newest = None
+                    continue
+                if sample is None:
+                    break
                 if newest is not None:
                     newest.delete()
                 newest = sample

@@ -113,6 +113,29 @@ def test_a_camera_that_created_the_events_with_defaults_still_streams():
         del early
 
 
+def test_a_held_frame_does_not_stop_next_newest_skipping_to_the_newest(stream):
+    """One frame kept, two more buffered: `next_newest` has to drop the older buffered one to
+    borrow the newer (the stream lends each subscriber two), not report too many held."""
+    daemon, topic = stream
+    with (
+        dc.FramePublisher(topic) as camera,
+        dc.CompletedSubscriber(topic) as sub,
+        dc.CompletedSubscriber(topic) as watch,
+    ):
+        seen = []
+        for seq in (800, 801, 802):
+            camera.publish(*frame_of(seq), depth_scale=0.001, frame_seq=seq)
+            # The watcher sees each completed frame, so `sub` has it buffered too.
+            with watch.next(5.0) as done:
+                check(done, seen)
+            if seq == 800:
+                kept = sub.next(5.0)
+        with sub.next(5.0) as newest:
+            assert newest.frame_seq == 802
+        check(kept, [])
+        kept.release()
+
+
 def test_holding_too_many_completed_frames_is_the_clients_own_error(stream):
     daemon, topic = stream
     sub = dc.CompletedSubscriber(topic)
