@@ -203,19 +203,19 @@ fi
 
 # I. A class refiner for H's model (beyond the paper: a small full-resolution network that
 #    reads the class map off the decoded semantic image and the frame), trained on 2000
-#    frames the UNet never saw (seed 4): 2500 steps at 1e-3, then to 3500 at 3e-4. Its
-#    checkpoints and a class bias (0, 0.5 or 1 on transparent and specular; a few negative
-#    ones too) are evaluated on the first 100 validation frames and the OpenNI2 frame; the
+#    frames the UNet never saw (seed 4): 1500 steps at 1e-3, then to 2500 at 3e-4. Its
+#    checkpoints and a class bias (0, 0.25 or 0.5 on transparent and specular; 0.75 and 1
+#    for the last) are evaluated on the first 100 validation frames and the OpenNI2 frame; the
 #    rule (models/README.md): among those whose fused all-pixel and object RMSE are no worse
 #    than H's without a refiner and that move at most 2 % of the OpenNI2 frame's valid
-#    pixels, the highest mean of the transparent and specular IoU (step 2500 with bias 0.5
+#    pixels, the highest mean of the transparent and specular IoU (step 2500 with bias 0.75
 #    on this run).
 [ -f "$WORK/refine/dataset.json" ] || $didsee synth --out "$WORK/refine" --count 2000 --seed 4
 refiner() { $didsee train-refiner --data "$WORK/refine" --init "$WORK/model14" \
-    --out "$WORK/refiner15" --batch 8 --crop 128x128 --layers 4 --coarse-layers 3 \
-    --coarse-factor 4 --checkpoint-every 250 --keep-checkpoints 20 --seed 1 "$@"; }
-reached "$WORK/refiner15" 2500 || refiner --steps 2500 --lr 1e-3 $(resume "$WORK/refiner15")
-refiner --steps 3500 --lr 3e-4 --resume
+    --out "$WORK/refiner15" --batch 8 --crop 128x128 --hidden-channels 24 --layers 4 \
+    --coarse-layers 4 --coarse-factor 8 --checkpoint-every 250 --keep-checkpoints 20 --seed 1 "$@"; }
+reached "$WORK/refiner15" 1500 || refiner --steps 1500 --lr 1e-3 $(resume "$WORK/refiner15")
+refiner --steps 2500 --lr 3e-4 --resume
 
 rm -rf models/embedded
 cp -r "$WORK/refiner15/checkpoint-0002500" models/embedded
@@ -223,7 +223,7 @@ rm -f models/embedded/optimizer.safetensors models/embedded/trainer_state.json
 python3 - models/embedded/class_refiner/config.json <<'PY'
 import json, sys
 d = json.load(open(sys.argv[1]))
-d["class_bias"] = [0.0, 0.0, 0.5, 0.5]
+d["class_bias"] = [0.0, 0.0, 0.75, 0.75]
 open(sys.argv[1], "w").write(json.dumps(d, indent=2) + "\n")
 PY
 echo "models/embedded updated; rebuild (cargo build --release -p didsee-service) to embed it, then:"
