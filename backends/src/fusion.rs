@@ -5,9 +5,13 @@
 //! lies behind, or along a mirror's reflected path), not too near.
 //!
 //! Alignment: each connected region of inserted pixels gets one offset, the median of
-//! `sensor - network` over the kept sensor pixels within `ring_px` of the region, applied in
-//! full at the seam and fading out over `fade_px` pixels into the region, so the inserted
-//! depth meets the sensor's at the seam without carrying the ring's error inside.
+//! `sensor - network` over the kept sensor pixels within `ring_px` of the region. It shifts the
+//! pixels of the region the class map trusts (the sensor's holes on surfaces it measures),
+//! over the whole region or fading out over `fade_px` pixels into it. A hole on a surface is
+//! most likely that surface going on, so its depth should meet the sensor's at the seam. A
+//! transparent or specular object is a surface of its own, in front of what surrounds it: the
+//! sensor's depth around it says nothing about the object's, and shifting the object towards
+//! the background behind it made its depth worse.
 
 use std::collections::VecDeque;
 
@@ -33,10 +37,9 @@ pub struct FusionSettings {
     /// How far around an inserted region (pixels, Chebyshev distance) the kept sensor pixels
     /// that fit its offset lie.
     pub ring_px: usize,
-    /// Over how many pixels into a region its offset fades out (0: the whole region is
-    /// shifted). The offset closes the step at the seam; further in, the network's own depth
-    /// is better than one carried over from around the region, whose ring often spans two
-    /// surfaces (holes lie along depth edges) or the network's blur across an outline.
+    /// Over how many pixels into a region its offset fades out (0, the default: the whole
+    /// region is shifted). Only the pixels of the region the class map trusts (the sensor's
+    /// holes) are shifted; transparent and specular ones keep the network's depth.
     pub fade_px: usize,
     /// Regions whose ring has fewer kept pixels than this are inserted without an offset.
     pub min_ring_pixels: usize,
@@ -64,7 +67,7 @@ impl Default for FusionSettings {
     fn default() -> Self {
         Self {
             ring_px: 4,
-            fade_px: 2,
+            fade_px: 0,
             min_ring_pixels: 8,
             class_margin: 0.0,
             see_through_m: Some(0.02),
@@ -241,7 +244,11 @@ pub fn fuse(
     source.clear();
     let mut taken = 0;
     for i in 0..n {
-        let offset = offsets.get(region[i] as usize).copied().unwrap_or(0.0);
+        let offset = if untrusted.get(i).copied().unwrap_or(false) {
+            0.0
+        } else {
+            offsets.get(region[i] as usize).copied().unwrap_or(0.0)
+        };
         let aligned = model_m[i] + if offset != 0.0 { offset * fade(i) } else { 0.0 };
         let sensor_behind = |margin: f32| sensor_m[i] - aligned > margin * sensor_m[i].powi(2);
         let replace = inserted[i]
@@ -370,6 +377,43 @@ mod tests {
         // No sensor pixel at all: the network's depth as it is.
         fuse(&[nan; 4], &[0.7; 4], &[], 2, &settings, &mut out, &mut src);
         assert_eq!(out, vec![0.7; 4]);
+    }
+
+    #[test]
+    fn a_glass_object_keeps_its_depth_while_a_hole_meets_the_sensor() {
+        // One row: a table at 1 m with a hole at pixels 2-3 and a glass object at 8-10 that
+        // the sensor reads through. The network has the table right except next to the two
+        // regions, where its depth is blurred 10 cm nearer, and the glass at 0.6 m.
+        let nan = f32::NAN;
+        let mut sensor = [1.0f32; 14];
+        sensor[2] = nan;
+        sensor[3] = nan;
+        let mut model = [1.0f32; 14];
+        for i in [1, 4, 7, 11] {
+            model[i] = 0.9;
+        }
+        for i in 2..4 {
+            model[i] = 0.8;
+        }
+        for i in 8..11 {
+            model[i] = 0.6;
+        }
+        let glass: Vec<bool> = (0..14).map(|i| (8..11).contains(&i)).collect();
+        let settings = FusionSettings {
+            ring_px: 1,
+            min_ring_pixels: 2,
+            ..FusionSettings::default()
+        };
+        let (mut out, mut src) = (Vec::new(), Vec::new());
+        fuse(&sensor, &model, &glass, 14, &settings, &mut out, &mut src);
+        // The hole is lifted by its ring's 0.1 m to meet the table; the glass is not moved
+        // towards the table behind it.
+        assert!(
+            (out[2] - 0.9).abs() < 1e-6 && (out[3] - 0.9).abs() < 1e-6,
+            "{out:?}"
+        );
+        assert_eq!(&out[8..11], &[0.6; 3]);
+        assert_eq!(src, [0, 0, 1, 1, 0, 0, 0, 0, 1, 1, 1, 0, 0, 0]);
     }
 
     #[test]

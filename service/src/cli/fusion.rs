@@ -11,7 +11,8 @@ pub struct FusionArgs {
     #[arg(long, default_value_t = FusionSettings::default().ring_px)]
     pub fusion_ring_px: usize,
     /// Fusion: over how many pixels into a region of model depth its offset fades out (0:
-    /// the whole region is shifted).
+    /// the whole region is shifted). The offset moves only the sensor's holes on surfaces
+    /// the class map trusts, never transparent or specular pixels.
     #[arg(long, default_value_t = FusionSettings::default().fade_px)]
     pub fusion_fade_px: usize,
     /// Fusion: shrink the class map's transparent and specular area by this many pixels
