@@ -51,6 +51,12 @@ pub struct ClassRefinerConfig {
     /// IoU for glass whose see-through depth is replaced.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub class_bias: Vec<f32>,
+    /// Also classify the frame mirrored left to right and average the two logits (after
+    /// mirroring the second back) before `class_bias`: twice the refiner's time, for a class
+    /// map that does not depend on which side of a pixel its context lies, nor on where the
+    /// coarse branch's pooling grid falls.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub mirror_average: bool,
 }
 
 fn default_coarse_factor() -> usize {
@@ -66,6 +72,7 @@ impl Default for ClassRefinerConfig {
             coarse_layers: 0,
             coarse_factor: default_coarse_factor(),
             class_bias: Vec::new(),
+            mirror_average: false,
         }
     }
 }
@@ -221,9 +228,19 @@ impl ClassRefiner {
     }
 
     /// The class of each pixel of each image of features `[B, INPUT_CHANNELS, H, W]`: the
-    /// largest logit after `class_bias`, `B` maps of `H * W`.
+    /// largest logit (averaged with the mirrored frame's, with `mirror_average`) after
+    /// `class_bias`, `B` maps of `H * W`.
     pub fn class_map(&self, features: &Tensor) -> Result<Vec<Vec<u8>>> {
-        let logits = self.forward(features)?;
+        let logits = if self.config.mirror_average {
+            // One pass over both: the convolutions run on a batch twice the size.
+            let b = features.dim(0)?;
+            let both = Tensor::cat(&[features, &features.flip(&[3])?], 0)?;
+            let logits = self.forward(&both)?;
+            let mirrored = logits.narrow(0, b, b)?.flip(&[3])?;
+            ((logits.narrow(0, 0, b)? + mirrored)? * 0.5)?
+        } else {
+            self.forward(features)?
+        };
         if self.config.class_bias.is_empty() {
             return Self::classes(&logits);
         }
@@ -284,6 +301,7 @@ mod tests {
                 coarse_layers: 1,
                 coarse_factor: 2,
                 class_bias: Vec::new(),
+                mirror_average: false,
             },
         )
         .expect("valid config")
@@ -363,6 +381,26 @@ mod tests {
             .expect_err("one bias for 4 classes")
             .to_string();
         assert!(e.contains("class_bias") && e.contains("4 finite"), "{e}");
+    }
+
+    #[test]
+    fn a_mirror_averaged_class_map_mirrors_with_the_frame() {
+        // An odd width puts the coarse branch's pooling grid elsewhere on the mirrored frame.
+        let varmap = VarMap::new();
+        let mut r = refiner(&varmap);
+        r.config.mirror_average = true;
+        let x = Tensor::randn(0f32, 1f32, (1, INPUT_CHANNELS, 5, 7), &Device::Cpu).expect("x");
+        let mirrored = x
+            .flip(&[3])
+            .expect("flip")
+            .contiguous()
+            .expect("contiguous");
+        let map = r.class_map(&x).expect("map").remove(0);
+        let of_mirrored = r.class_map(&mirrored).expect("map").remove(0);
+        for row in 0..5 {
+            let a: Vec<u8> = map[row * 7..(row + 1) * 7].iter().rev().copied().collect();
+            assert_eq!(a, of_mirrored[row * 7..(row + 1) * 7], "row {row}");
+        }
     }
 
     #[test]

@@ -228,6 +228,7 @@ mod tests {
             coarse_layers: 1,
             coarse_factor: 4,
             class_bias: Vec::new(),
+            mirror_average: false,
         };
         let vb = candle_nn::VarBuilder::from_varmap(&varmap, candle_core::DType::F32, &Device::Cpu);
         ClassRefiner::new(vb, config.clone()).unwrap();

@@ -232,6 +232,7 @@ pub fn train_refiner(cfg: &LoopConfig, rc: &RefinerConfig) -> Result<PathBuf, La
             coarse_layers: rc.coarse_layers,
             coarse_factor: rc.coarse_factor,
             class_bias: Vec::new(),
+            mirror_average: false,
         },
     };
     let varmap = VarMap::new();
