@@ -392,12 +392,8 @@ mod tests {
         for i in [1, 4, 7, 11] {
             model[i] = 0.9;
         }
-        for i in 2..4 {
-            model[i] = 0.8;
-        }
-        for i in 8..11 {
-            model[i] = 0.6;
-        }
+        model[2..4].fill(0.8);
+        model[8..11].fill(0.6);
         let glass: Vec<bool> = (0..14).map(|i| (8..11).contains(&i)).collect();
         let settings = FusionSettings {
             ring_px: 1,
