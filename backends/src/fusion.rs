@@ -1,8 +1,8 @@
 //! Sensor-trusting fusion: the sensor's depth wherever it is valid on a surface it measures
-//! well, the network's depth (aligned to the sensor) only where the sensor has no depth or the
-//! class map says the surface is transparent or specular and the sensor reads deeper than the
-//! network there: such surfaces make an active sensor read too deep (through the glass to what
-//! lies behind, or along a mirror's reflected path), not too near.
+//! well, the network's depth only where the sensor has no depth or the class map says the
+//! surface is transparent or specular and the sensor reads deeper than the network there:
+//! such surfaces make an active sensor read too deep (through the glass to what lies behind,
+//! or along a mirror's reflected path), not too near.
 //!
 //! Alignment: each connected region of inserted pixels gets one offset, the median of
 //! `sensor - network` over the kept sensor pixels within `ring_px` of the region. It shifts the
@@ -21,7 +21,7 @@ use std::collections::VecDeque;
 pub enum DepthSource {
     /// The sensor's own depth, unchanged.
     Sensor = 0,
-    /// The network's depth, aligned to the sensor around its region.
+    /// The network's depth (in the sensor's holes, shifted to meet the sensor around them).
     Model = 1,
     /// A classical hole fill from the neighbouring sensor depth.
     Fill = 2,

@@ -249,7 +249,7 @@ pub struct Completed {
     pub class_map: Option<Vec<u8>>,
     /// Organised cloud, H*W*3 metres (x right, y down, z forward), NaN where depth is NaN.
     pub points_m: Option<Vec<f32>>,
-    /// Per pixel: 0 the sensor's depth, 1 the model's (aligned), 2 a classical fill.
+    /// Per pixel: 0 the sensor's depth, 1 the model's, 2 a classical fill.
     pub source_map: Option<Vec<u8>>,
     /// The range the backend normalised into.
     pub range: Option<DepthRange>,

@@ -112,7 +112,7 @@ pub struct ResponseView<'a> {
     pub class_map: Option<&'a [u8]>,
     /// Organised cloud, H*W*3 f32 metres (x right, y down, z forward); NaN where depth is NaN.
     pub points_m: Option<Cow<'a, [f32]>>,
-    /// Where each pixel's depth came from: 0 sensor, 1 model (aligned), 2 classical fill.
+    /// Where each pixel's depth came from: 0 sensor, 1 model, 2 classical fill.
     pub source_map: Option<&'a [u8]>,
 }
 

@@ -186,8 +186,8 @@ class Completed:
     class_map: H x W uint8 (0 background, 1 diffuse, 2 transparent, 3 specular), if asked.
     points: N x 3 float32 metres (N = H*W, row-major; x right, y down, z forward), NaN where
         no depth.
-    source_map: H x W uint8: 0 the sensor's depth kept, 1 the model's (aligned), 2 a
-        classical fill.
+    source_map: H x W uint8: 0 the sensor's depth kept, 1 the model's, 2 a classical
+        fill.
     timings_us: daemon stage timings plus the client's round trip, in microseconds.
     depth_range_m: the (min, max) metres the model normalised the depth into.
     frame_seq: the camera frame counter, echoed (streaming mode).

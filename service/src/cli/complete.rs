@@ -33,7 +33,7 @@ pub struct CompleteArgs {
     #[arg(long)]
     semantic: bool,
     /// fused (default): the sensor's depth where it is valid on an opaque surface, the model's
-    /// (aligned to the sensor) elsewhere; model: the network's own depth at every pixel.
+    /// elsewhere (holes shifted to meet the sensor); model: the network's own depth at every pixel.
     #[arg(long, default_value = "fused", value_parser = ["fused", "model"])]
     output: String,
     /// iceoryx2 service name of the daemon.
@@ -188,7 +188,7 @@ pub fn write_outputs(out: &Path, done: &Completed, rgb: &[u8]) -> Result<()> {
         "files": {
             "depth.png": "uint16, 1 unit = 1 mm, 0 = no depth",
             "depth.npy": "float32 metres, shape (height, width), NaN = no depth",
-            "source.png": if done.source_map.is_some() { "uint8 per pixel: 0 sensor depth kept, 1 model depth (aligned to the sensor), 2 classical fill" } else { "not written: the backend reports no source" },
+            "source.png": if done.source_map.is_some() { "uint8 per pixel: 0 sensor depth kept, 1 model depth, 2 classical fill" } else { "not written: the backend reports no source" },
             "class.png": if done.class_map.is_some() { "uint8 class id per pixel: 0 background, 1 diffuse, 2 transparent, 3 specular" } else { "not written: no --semantic, or the backend predicts no class map" },
             "depth_color.png": format!("turbo colour map over [{lo:.3}, {hi:.3}] m, black = no depth"),
             "points.ply": if points.is_some() { "binary PLY, float x y z metres (x right, y down, z forward), uchar rgb" } else { "not written: no --intrinsics" },
