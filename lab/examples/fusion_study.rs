@@ -12,25 +12,13 @@ use anyhow::{bail, Context, Result};
 use didsee_backends::fusion::{fuse, is_untrusted_class, FusionSettings};
 use didsee_backends::BackendOutput;
 use didsee_lab::data as datasets;
-use didsee_lab::eval::metrics::{image_metrics, masks, DepthMetrics};
+use didsee_lab::eval::metrics::{image_metrics, masks, EmptyMask, MeanMetrics};
 use didsee_lab::eval::predict::in_process;
 
-#[derive(Default)]
-struct Mean {
-    sum: f64,
-    images: usize,
-}
-
-impl Mean {
-    fn add(&mut self, m: Option<DepthMetrics>) {
-        if let Some(m) = m {
-            self.sum += m.rmse_m;
-            self.images += 1;
-        }
-    }
-    fn value(&self) -> f64 {
-        self.sum / self.images.max(1) as f64
-    }
+/// The mean over images of RMSE, as `didsee eval` reports it (images with an empty mask are
+/// left out, as there).
+fn rmse(m: &MeanMetrics) -> f64 {
+    m.mean().map_or(0.0, |m| m.rmse_m)
 }
 
 struct Frame {
@@ -176,22 +164,22 @@ fn main() -> Result<()> {
     }
     println!("\n| variant | all, model's classes | objects | all, GT classes | objects |");
     println!("|---|---|---|---|---|");
-    let mut model_alone = (Mean::default(), Mean::default());
+    let mut model_alone = (MeanMetrics::default(), MeanMetrics::default());
     for f in &frames {
-        model_alone
-            .0
-            .add(image_metrics(&f.model_m, &f.gt_m, &f.all));
-        model_alone
-            .1
-            .add(image_metrics(&f.model_m, &f.gt_m, &f.object));
+        let (all, object) = &mut model_alone;
+        all.add(image_metrics(&f.model_m, &f.gt_m, &f.all), EmptyMask::Skip);
+        object.add(
+            image_metrics(&f.model_m, &f.gt_m, &f.object),
+            EmptyMask::Skip,
+        );
     }
     println!(
         "| network alone | {:.4} | {:.4} | | |",
-        model_alone.0.value(),
-        model_alone.1.value()
+        rmse(&model_alone.0),
+        rmse(&model_alone.1)
     );
     for (name, settings) in &variants {
-        let mut means: [Mean; 4] = Default::default();
+        let mut means = [MeanMetrics::default(); 4];
         for f in &frames {
             for (k, classes) in [&f.predicted, &f.truth].into_iter().enumerate() {
                 fuse(
@@ -203,16 +191,16 @@ fn main() -> Result<()> {
                     &mut fused,
                     &mut source,
                 );
-                means[2 * k].add(image_metrics(&fused, &f.gt_m, &f.all));
-                means[2 * k + 1].add(image_metrics(&fused, &f.gt_m, &f.object));
+                means[2 * k].add(image_metrics(&fused, &f.gt_m, &f.all), EmptyMask::Skip);
+                means[2 * k + 1].add(image_metrics(&fused, &f.gt_m, &f.object), EmptyMask::Skip);
             }
         }
         println!(
             "| {name} | {:.4} | {:.4} | {:.4} | {:.4} |",
-            means[0].value(),
-            means[1].value(),
-            means[2].value(),
-            means[3].value()
+            rmse(&means[0]),
+            rmse(&means[1]),
+            rmse(&means[2]),
+            rmse(&means[3])
         );
     }
     Ok(())
