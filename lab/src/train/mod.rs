@@ -1,7 +1,8 @@
 //! Training: the data ([`data`]), the loop the trainers share ([`run`]), and the trainers: the
 //! UNet with the paper's recipe ([`unet`]), the small autoencoder ([`vae`]) and the class
-//! refiner ([`refiner`]).
+//! refiner ([`refiner`]); and the mean of a run's checkpoints ([`average`]).
 
+pub mod average;
 pub mod data;
 pub mod refiner;
 pub mod run;

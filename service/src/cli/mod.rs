@@ -71,6 +71,9 @@ enum Command {
     /// Train a class refiner for a model folder: a small full-resolution network that reads
     /// the class map off the decoded semantic image and the frame (written to class_refiner/).
     TrainRefiner(Box<train::TrainRefinerArgs>),
+    /// Write the mean of several checkpoints of one training run as one model folder
+    /// (stochastic weight averaging): each weight averaged, frozen files copied.
+    AverageCheckpoints(train::AverageCheckpointsArgs),
     /// Write the embedded model's starting folder: a trained small VAE and a fresh UNet.
     InitSmall(train::InitSmallArgs),
     /// Turn a stock SD2 folder into a DidSee-shaped one (12-channel conv_in, task switcher,
@@ -106,6 +109,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Train(a) => train::train(*a),
         Command::TrainVae(a) => train::train_vae(*a),
         Command::TrainRefiner(a) => train::train_refiner(*a),
+        Command::AverageCheckpoints(a) => train::average(a),
         Command::InitSmall(a) => train::init_small(a),
         Command::EvalExamples { out } => eval::write_examples(&out),
         Command::Bench(b) => bench::run(b),

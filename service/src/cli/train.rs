@@ -1,11 +1,13 @@
 //! Training commands: `didsee train` (the UNet, the paper's recipe), `didsee train-vae` (the
-//! small autoencoder) and `didsee init-small` (the embedded model's starting folder). The
+//! small autoencoder), `didsee train-refiner`, `didsee average-checkpoints` and `didsee
+//! init-small` (the embedded model's starting folder). The
 //! loops are the lab's ([`didsee_lab::train`]); this file parses their arguments.
 
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use didsee_lab::train::average::average_checkpoints;
 use didsee_lab::train::refiner::{train_refiner as train_refiner_loop, RefinerConfig};
 use didsee_lab::train::unet::{train_unet, LossSpace, Objective, UNetConfig};
 use didsee_lab::train::vae::{train_vae as train_vae_loop, VaeConfig};
@@ -339,6 +341,26 @@ pub fn train_refiner(a: TrainRefinerArgs) -> Result<()> {
         class_weights,
     };
     train_refiner_loop(&cfg, &rc)?;
+    Ok(())
+}
+
+#[derive(Args, Debug)]
+pub struct AverageCheckpointsArgs {
+    /// Checkpoint folders of one run (at least two), oldest first: configs come from the last.
+    #[arg(required = true, num_args = 2..)]
+    checkpoints: Vec<PathBuf>,
+    /// The model folder to write (replaced if it exists).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn average(a: AverageCheckpointsArgs) -> Result<()> {
+    let n = average_checkpoints(&a.checkpoints, &a.out)?;
+    println!(
+        "{}: {n} tensors averaged over {} checkpoints",
+        a.out.display(),
+        a.checkpoints.len()
+    );
     Ok(())
 }
 
