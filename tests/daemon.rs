@@ -120,6 +120,7 @@ fn a_flood_of_rejections_writes_a_few_plain_log_lines() {
         "the daemon did not start"
     );
     // 6250 rounds of the 16 malformed kinds: 100 000 rejections.
+    let flood = Instant::now();
     let out = run_ok(loadgen(&[
         "malformed",
         "--service",
@@ -138,9 +139,13 @@ fn a_flood_of_rejections_writes_a_few_plain_log_lines() {
     let written = std::fs::read_to_string(&log).expect("read the log");
     let _ = std::fs::remove_file(&log);
     let rejection_lines = written.lines().filter(|l| l.contains("reject")).count();
+    // One line in full and one summary per 10 s interval (the daemon's REJECTION_LOG_INTERVAL)
+    // that the flood lasted; on a loaded machine it lasts several.
+    let intervals = flood.elapsed().as_secs() as usize / 10 + 2;
     assert!(
-        (1..=10).contains(&rejection_lines),
-        "{rejection_lines} lines about rejections:\n{written}"
+        (1..=2 * intervals).contains(&rejection_lines),
+        "{rejection_lines} lines about rejections in {} intervals:\n{written}",
+        intervals
     );
     assert!(
         !written.contains('\x1b'),
