@@ -34,9 +34,15 @@ pub fn average_checkpoints(checkpoints: &[PathBuf], out: &Path) -> Result<usize>
             checkpoints.len()
         )));
     }
-    if checkpoints.iter().any(|c| c.as_path() == out) {
+    // `out` is replaced: it must not hold any of the checkpoints it is made from.
+    let resolved = |p: &Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf());
+    let out_resolved = resolved(out);
+    if checkpoints
+        .iter()
+        .any(|c| resolved(c).starts_with(&out_resolved))
+    {
         return Err(LabError::Options(format!(
-            "--out {}: is one of the checkpoints; give a new folder",
+            "--out {}: is or holds one of the checkpoints; give a new folder",
             out.display()
         )));
     }
@@ -251,7 +257,7 @@ mod tests {
     }
 
     #[test]
-    fn one_checkpoint_or_the_output_among_them_is_refused() {
+    fn one_checkpoint_or_an_output_that_holds_them_is_refused() {
         let tmp = tempfile::tempdir().unwrap();
         let a = checkpoint(&tmp.path().join("a"), &[1.0], &[0.0]);
         let err = average_checkpoints(std::slice::from_ref(&a), &tmp.path().join("m"))
@@ -259,9 +265,15 @@ mod tests {
             .to_string();
         assert!(err.contains("at least 2"), "{err}");
         let b = checkpoint(&tmp.path().join("b"), &[2.0], &[0.0]);
-        let err = average_checkpoints(&[a.clone(), b], &a)
+        let err = average_checkpoints(&[a.clone(), b.clone()], &a)
             .unwrap_err()
             .to_string();
-        assert!(err.contains("is one of the checkpoints"), "{err}");
+        assert!(err.contains("is or holds one of the checkpoints"), "{err}");
+        // Nor the run folder that holds them.
+        let err = average_checkpoints(&[a.clone(), b], tmp.path())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("is or holds one of the checkpoints"), "{err}");
+        assert!(a.join("class_refiner/config.json").exists());
     }
 }
