@@ -69,7 +69,8 @@ pub fn average_checkpoints(checkpoints: &[PathBuf], out: &Path) -> Result<usize>
     Ok(averaged)
 }
 
-/// The files under `dir` (paths relative to the checkpoint), training state left out.
+/// The files under `root/rel`, as paths relative to `root` (the checkpoint), training state
+/// left out.
 fn list_files(root: &Path, rel: &Path, files: &mut Vec<PathBuf>) -> Result<()> {
     let dir = root.join(rel);
     let mut entries = std::fs::read_dir(&dir)
