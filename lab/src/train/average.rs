@@ -17,6 +17,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 
+use super::run::copy_model_folder;
 use crate::error::PathContext;
 use crate::LabError;
 
@@ -47,46 +48,32 @@ pub fn average_checkpoints(checkpoints: &[PathBuf], out: &Path) -> Result<usize>
         )));
     }
     let last = &checkpoints[checkpoints.len() - 1];
-    let mut files = Vec::new();
-    list_files(last, Path::new(""), &mut files)?;
     if out.exists() {
         std::fs::remove_dir_all(out).at(out)?;
     }
+    // The last checkpoint as a model folder, then each weights file that differs between the
+    // checkpoints replaced by the mean.
+    copy_model_folder(last, out, &TRAINING_STATE)?;
+    let mut weights = Vec::new();
+    list_weights(out, Path::new(""), &mut weights)?;
     let mut averaged = 0;
-    for rel in files {
-        let dest = out.join(&rel);
-        if let Some(parent) = dest.parent() {
-            std::fs::create_dir_all(parent).at(parent)?;
-        }
+    for rel in weights {
         let paths: Vec<PathBuf> = checkpoints.iter().map(|c| c.join(&rel)).collect();
-        let is_weights = rel.extension().is_some_and(|e| e == "safetensors");
-        if is_weights && !all_identical(&paths)? {
-            averaged += average_file(&paths, &dest)?;
-        } else {
-            std::fs::copy(last.join(&rel), &dest).at(&dest)?;
+        if !all_identical(&paths)? {
+            averaged += average_file(&paths, &out.join(&rel))?;
         }
     }
     Ok(averaged)
 }
 
-/// The files under `root/rel`, as paths relative to `root` (the checkpoint), training state
-/// left out.
-fn list_files(root: &Path, rel: &Path, files: &mut Vec<PathBuf>) -> Result<()> {
+/// The `.safetensors` files under `root/rel`, as paths relative to `root`.
+fn list_weights(root: &Path, rel: &Path, files: &mut Vec<PathBuf>) -> Result<()> {
     let dir = root.join(rel);
-    let mut entries = std::fs::read_dir(&dir)
-        .at(&dir)?
-        .collect::<std::io::Result<Vec<_>>>()
-        .at(&dir)?;
-    entries.sort_by_key(|e| e.file_name());
-    for e in entries {
-        let name = e.file_name();
-        if rel.as_os_str().is_empty() && TRAINING_STATE.iter().any(|s| name == *s) {
-            continue;
-        }
-        let path = rel.join(&name);
-        if e.path().is_dir() {
-            list_files(root, &path, files)?;
-        } else {
+    for e in std::fs::read_dir(&dir).at(&dir)? {
+        let path = rel.join(e.at(&dir)?.file_name());
+        if root.join(&path).is_dir() {
+            list_weights(root, &path, files)?;
+        } else if path.extension().is_some_and(|x| x == "safetensors") {
             files.push(path);
         }
     }
