@@ -258,14 +258,19 @@ fn camera_faster_than_backend_two_subscribers_see_newest_untorn_frames() {
     ]));
     assert!(String::from_utf8_lossy(&camera.stdout).contains("published 600"));
     for mut s in subs {
-        let _ = s.wait_exit(Duration::from_secs(30));
+        // The exit status tells a subscriber that failed (its error is on stderr) from one
+        // that saw a torn frame.
+        let exit = s.wait_exit(Duration::from_secs(30));
         let rest = s.rest();
         let seen: Vec<u64> = rest
             .iter()
             .find_map(|l| l.strip_prefix("seen "))
             .map(|l| l.split(' ').filter_map(|x| x.parse().ok()).collect())
             .unwrap_or_default();
-        assert!(rest.iter().any(|l| l == "torn 0"), "{rest:?}");
+        assert!(
+            rest.iter().any(|l| l == "torn 0"),
+            "subscriber exit {exit:?}, stdout {rest:?}"
+        );
         assert!(seen.len() >= 2, "too few frames seen: {seen:?}");
         assert!(
             seen.windows(2).all(|w| w[0] < w[1]),
