@@ -61,6 +61,12 @@ pub struct FusionSettings {
     /// where the sensor usually reads the surface right, but the see-through test already
     /// keeps those readings, and shrinking cost more object pixels than it kept right.
     pub erode_px: usize,
+    /// Before any region's offset is fitted, shift the network's whole depth map by the
+    /// median of sensor minus network over the measured pixels the class map trusts (at
+    /// least `min_ring_pixels` of them). The network's depth carries a bias per frame; glass
+    /// regions, which take no ring offset, and the see-through test then compare the
+    /// sensor with a depth on its own scale.
+    pub frame_offset: bool,
 }
 
 impl Default for FusionSettings {
@@ -72,6 +78,7 @@ impl Default for FusionSettings {
             class_margin: 0.0,
             see_through_m: Some(0.02),
             erode_px: 0,
+            frame_offset: true,
         }
     }
 }
@@ -139,6 +146,16 @@ pub fn fuse(
     let inserted: Vec<bool> = (0..n)
         .map(|i| !sensor_m[i].is_finite() || untrusted.get(i).copied().unwrap_or(false))
         .collect();
+    let frame_offset = if settings.frame_offset {
+        let residuals: Vec<f32> = (0..n)
+            .filter(|&i| !inserted[i] && model_m[i].is_finite())
+            .map(|i| sensor_m[i] - model_m[i])
+            .collect();
+        median(residuals, settings.min_ring_pixels)
+    } else {
+        0.0
+    };
+    let model = |i: usize| model_m[i] + frame_offset;
 
     // Label the connected regions of inserted pixels (4-neighbourhood).
     const NONE: u32 = u32::MAX;
@@ -215,18 +232,12 @@ pub fn fuse(
     let mut residuals: Vec<Vec<f32>> = vec![Vec::new(); regions as usize];
     for i in 0..n {
         if ring[i] != NONE && model_m[i].is_finite() {
-            residuals[ring[i] as usize].push(sensor_m[i] - model_m[i]);
+            residuals[ring[i] as usize].push(sensor_m[i] - model(i));
         }
     }
     let offsets: Vec<f32> = residuals
         .into_iter()
-        .map(|mut r| {
-            if r.len() < settings.min_ring_pixels.max(1) {
-                return 0.0;
-            }
-            let mid = r.len() / 2;
-            *r.select_nth_unstable_by(mid, f32::total_cmp).1
-        })
+        .map(|r| median(r, settings.min_ring_pixels))
         .collect();
 
     let depth_in = if settings.fade_px > 0 {
@@ -249,7 +260,7 @@ pub fn fuse(
         } else {
             offsets.get(region[i] as usize).copied().unwrap_or(0.0)
         };
-        let aligned = model_m[i] + if offset != 0.0 { offset * fade(i) } else { 0.0 };
+        let aligned = model(i) + if offset != 0.0 { offset * fade(i) } else { 0.0 };
         let sensor_behind = |margin: f32| sensor_m[i] - aligned > margin * sensor_m[i].powi(2);
         let replace = inserted[i]
             && (!sensor_m[i].is_finite() || settings.see_through_m.is_none_or(sensor_behind));
@@ -263,6 +274,15 @@ pub fn fuse(
         }
     }
     taken
+}
+
+/// The median of `values`, or 0 when there are fewer than `min_count` (at least one).
+fn median(mut values: Vec<f32>, min_count: usize) -> f32 {
+    if values.len() < min_count.max(1) {
+        return 0.0;
+    }
+    let mid = values.len() / 2;
+    *values.select_nth_unstable_by(mid, f32::total_cmp).1
 }
 
 /// For each inserted pixel, its Chebyshev distance to the nearest kept pixel (1 next to the
@@ -349,6 +369,8 @@ mod tests {
             ring_px: 2,
             min_ring_pixels: 2,
             fade_px: 2,
+            // The frame's offset would already bring the network to 2 m everywhere.
+            frame_offset: false,
             ..FusionSettings::default()
         };
         let (mut out, mut src) = (Vec::new(), Vec::new());
@@ -466,6 +488,49 @@ mod tests {
         };
         fuse(&sensor, &model, &glass, 5, &settings, &mut out, &mut src);
         assert_eq!(src, [0, 1, 1, 1, 0]);
+    }
+
+    #[test]
+    fn the_network_is_first_brought_to_the_sensors_depth_over_the_frame() {
+        // One row: a table at 1 m that the sensor reads right, with two glass objects on it.
+        // At pixels 4-6 the sensor reads the table through the glass (true depth 0.6 m); at
+        // 12-14 it reads the glass surface itself (0.6 m). The network has every depth 10 cm
+        // too near.
+        let mut sensor = [1.0f32; 18];
+        sensor[12..15].fill(0.6);
+        let mut model = [0.9f32; 18];
+        model[4..7].fill(0.5);
+        model[12..15].fill(0.5);
+        let glass: Vec<bool> = (0..18)
+            .map(|i| (4..7).contains(&i) || (12..15).contains(&i))
+            .collect();
+        let (mut out, mut src) = (Vec::new(), Vec::new());
+        let settings = FusionSettings {
+            ring_px: 1,
+            ..FusionSettings::default()
+        };
+        fuse(&sensor, &model, &glass, 18, &settings, &mut out, &mut src);
+        // The see-through glass takes the network's depth lifted by the frame's 0.1 m; the
+        // glass the sensor read right keeps the sensor's depth.
+        assert!(out[4..7].iter().all(|d| (d - 0.6).abs() < 1e-6), "{out:?}");
+        assert_eq!(&out[12..15], &[0.6; 3]);
+        assert_eq!(src.iter().filter(|&&s| s == 1).count(), 3);
+        // Without it, both objects take the network's depth, 10 cm too near.
+        let settings = FusionSettings {
+            frame_offset: false,
+            ..settings
+        };
+        fuse(&sensor, &model, &glass, 18, &settings, &mut out, &mut src);
+        assert_eq!(&out[4..7], &[0.5; 3]);
+        assert_eq!(&out[12..15], &[0.5; 3]);
+        // Fewer measured pixels the class map trusts than `min_ring_pixels`: no frame offset.
+        let settings = FusionSettings {
+            frame_offset: true,
+            min_ring_pixels: 13,
+            ..settings
+        };
+        fuse(&sensor, &model, &glass, 18, &settings, &mut out, &mut src);
+        assert_eq!(&out[4..7], &[0.5; 3]);
     }
 
     #[test]

@@ -144,6 +144,13 @@ fn main() -> Result<()> {
         ));
     }
     variants.push((
+        "no frame offset".into(),
+        FusionSettings {
+            frame_offset: false,
+            ..defaults
+        },
+    ));
+    variants.push((
         "no offset at all".into(),
         FusionSettings {
             min_ring_pixels: usize::MAX,

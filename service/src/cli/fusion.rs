@@ -33,6 +33,11 @@ pub struct FusionArgs {
     /// make a sensor read too deep, never too near. `off`: the class map alone decides.
     #[arg(long, default_value_t = SeeThrough(FusionSettings::default().see_through_m), allow_negative_numbers = true, value_parser = see_through_m)]
     pub fusion_see_through_m: SeeThrough,
+    /// Fusion: shift the network's depth map by the median of sensor minus network over the
+    /// measured pixels the class map trusts before fitting each region's offset (`on`), or
+    /// leave it as the network gave it (`off`).
+    #[arg(long, action = clap::ArgAction::Set, default_value = on_off(FusionSettings::default().frame_offset), value_parser = on_off_flag)]
+    pub fusion_frame_offset: bool,
 }
 
 impl FusionArgs {
@@ -43,6 +48,7 @@ impl FusionArgs {
             erode_px: self.fusion_erode_px,
             class_margin: self.fusion_class_margin,
             see_through_m: self.fusion_see_through_m.0,
+            frame_offset: self.fusion_frame_offset,
             ..FusionSettings::default()
         }
     }
@@ -76,5 +82,22 @@ fn class_margin(s: &str) -> Result<f32, String> {
     match s.parse::<f32>() {
         Ok(m) if (-2.0..=2.0).contains(&m) => Ok(m),
         _ => Err(format!("{s:?}: must be a number from -2 to 2")),
+    }
+}
+
+fn on_off(on: bool) -> &'static str {
+    if on {
+        "on"
+    } else {
+        "off"
+    }
+}
+
+/// `on` or `off`.
+fn on_off_flag(s: &str) -> Result<bool, String> {
+    match s {
+        "on" => Ok(true),
+        "off" => Ok(false),
+        _ => Err(format!("{s:?}: must be on or off")),
     }
 }
