@@ -61,11 +61,14 @@ pub struct FusionSettings {
     /// where the sensor usually reads the surface right, but the see-through test already
     /// keeps those readings, and shrinking cost more object pixels than it kept right.
     pub erode_px: usize,
-    /// Before any region's offset is fitted, shift the network's whole depth map by the
-    /// median of sensor minus network over the measured pixels the class map trusts (at
-    /// least `min_ring_pixels` of them). The network's depth carries a bias per frame; glass
-    /// regions, which take no ring offset, and the see-through test then compare the
-    /// sensor with a depth on its own scale.
+    /// Bring the network's depth to the sensor's scale by the median of sensor minus network
+    /// over the measured pixels the class map trusts (at least `min_ring_pixels` of them)
+    /// before the see-through test compares the two, and before each region's ring offset
+    /// is fitted (a hole whose ring is too small keeps this one). The network's depth carries
+    /// a bias per frame: on a real frame of a bookshelf at 2 m it was nearer than the sensor
+    /// by more than the test's margin, so surfaces the class map took for glass lost the
+    /// sensor's right depth. Transparent and specular pixels that take the network's depth
+    /// take it unshifted: on objects the bias is not the frame's (docs/measurements.md).
     pub frame_offset: bool,
 }
 
@@ -255,18 +258,20 @@ pub fn fuse(
     source.clear();
     let mut taken = 0;
     for i in 0..n {
-        let offset = if untrusted.get(i).copied().unwrap_or(false) {
-            0.0
+        let glass = untrusted.get(i).copied().unwrap_or(false);
+        // The network's depth on the sensor's scale: what the see-through test compares.
+        let aligned = if glass {
+            model(i)
         } else {
-            offsets.get(region[i] as usize).copied().unwrap_or(0.0)
+            let offset = offsets.get(region[i] as usize).copied().unwrap_or(0.0);
+            model(i) + if offset != 0.0 { offset * fade(i) } else { 0.0 }
         };
-        let aligned = model(i) + if offset != 0.0 { offset * fade(i) } else { 0.0 };
         let sensor_behind = |margin: f32| sensor_m[i] - aligned > margin * sensor_m[i].powi(2);
         let replace = inserted[i]
             && (!sensor_m[i].is_finite() || settings.see_through_m.is_none_or(sensor_behind));
         if replace {
             taken += 1;
-            out_m.push(aligned);
+            out_m.push(if glass { model_m[i] } else { aligned });
             source.push(DepthSource::Model as u8);
         } else {
             out_m.push(sensor_m[i]);
@@ -491,7 +496,7 @@ mod tests {
     }
 
     #[test]
-    fn the_network_is_first_brought_to_the_sensors_depth_over_the_frame() {
+    fn the_see_through_test_compares_the_sensor_with_the_network_on_its_scale() {
         // One row: a table at 1 m that the sensor reads right, with two glass objects on it.
         // At pixels 4-6 the sensor reads the table through the glass (true depth 0.6 m); at
         // 12-14 it reads the glass surface itself (0.6 m). The network has every depth 10 cm
@@ -510,18 +515,17 @@ mod tests {
             ..FusionSettings::default()
         };
         fuse(&sensor, &model, &glass, 18, &settings, &mut out, &mut src);
-        // The see-through glass takes the network's depth lifted by the frame's 0.1 m; the
-        // glass the sensor read right keeps the sensor's depth.
-        assert!(out[4..7].iter().all(|d| (d - 0.6).abs() < 1e-6), "{out:?}");
+        // Against the network lifted by the frame's 0.1 m, the glass the sensor read right
+        // keeps the sensor's depth; the see-through glass takes the network's own depth.
         assert_eq!(&out[12..15], &[0.6; 3]);
+        assert_eq!(&out[4..7], &[0.5; 3]);
         assert_eq!(src.iter().filter(|&&s| s == 1).count(), 3);
-        // Without it, both objects take the network's depth, 10 cm too near.
+        // Without it, the sensor's right reading of the second object is replaced too.
         let settings = FusionSettings {
             frame_offset: false,
             ..settings
         };
         fuse(&sensor, &model, &glass, 18, &settings, &mut out, &mut src);
-        assert_eq!(&out[4..7], &[0.5; 3]);
         assert_eq!(&out[12..15], &[0.5; 3]);
         // Fewer measured pixels the class map trusts than `min_ring_pixels`: no frame offset.
         let settings = FusionSettings {
@@ -530,7 +534,7 @@ mod tests {
             ..settings
         };
         fuse(&sensor, &model, &glass, 18, &settings, &mut out, &mut src);
-        assert_eq!(&out[4..7], &[0.5; 3]);
+        assert_eq!(&out[12..15], &[0.5; 3]);
     }
 
     #[test]

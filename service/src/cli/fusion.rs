@@ -33,9 +33,10 @@ pub struct FusionArgs {
     /// make a sensor read too deep, never too near. `off`: the class map alone decides.
     #[arg(long, default_value_t = SeeThrough(FusionSettings::default().see_through_m), allow_negative_numbers = true, value_parser = see_through_m)]
     pub fusion_see_through_m: SeeThrough,
-    /// Fusion: shift the network's depth map by the median of sensor minus network over the
-    /// measured pixels the class map trusts before fitting each region's offset (`on`), or
-    /// leave it as the network gave it (`off`).
+    /// Fusion: compare the sensor with the network's depth shifted by the median of sensor
+    /// minus network over the measured pixels the class map trusts (`on`), in the
+    /// see-through test and for a hole whose ring is too small, or with the network's depth
+    /// as it is (`off`). Transparent and specular pixels take the network's own depth.
     #[arg(long, action = clap::ArgAction::Set, default_value = on_off(FusionSettings::default().frame_offset), value_parser = on_off_flag)]
     pub fusion_frame_offset: bool,
 }
