@@ -203,29 +203,29 @@ fi
 
 # I. A class refiner for H's model (beyond the paper: a small full-resolution network that
 #    reads the class map off the decoded semantic image and the frame), trained on 2000
-#    frames the UNet never saw (seed 4): 1500 steps at 1e-3, to 2500 at 3e-4, then to 5000
+#    frames the UNet never saw (seed 4): 1500 steps at 1e-3, to 2500 at 3e-4, then to 7000
 #    at 2e-4; the model is the mean of the checkpoints from step 2500 on (stochastic weight
-#    averaging, `didsee average-checkpoints`). Means of checkpoints and a class bias (0, 0.25
-#    or 0.5 on transparent and specular) are evaluated on the first 100 validation frames
-#    and the OpenNI2 frame; the rule (models/README.md): among those no worse than the
-#    single step-2500 checkpoint with bias 0.75 in any figure and that move at most 2 % of
-#    the OpenNI2 frame's valid pixels, the largest smaller gain of transparent IoU and object
-#    RMSE (the mean of steps 2500-5000 with bias 0.25 on this run).
+#    averaging, `didsee average-checkpoints`). Means of checkpoints and a class bias on
+#    transparent and specular are evaluated on the first 100 validation frames and the
+#    OpenNI2 frame; the rule (models/README.md): among those no worse than the single
+#    step-2500 checkpoint with bias 0.75 in any figure, with transparent IoU at least 0.545
+#    and moving at most 2 % of the OpenNI2 frame's valid pixels, the lowest object RMSE (the
+#    mean of steps 2500-7000 with bias 0.5 on transparent and 0.25 on specular on this run).
 [ -f "$WORK/refine/dataset.json" ] || $didsee synth --out "$WORK/refine" --count 2000 --seed 4
 refiner() { $didsee train-refiner --data "$WORK/refine" --init "$WORK/model14" \
     --out "$WORK/refiner15" --batch 8 --crop 128x128 --hidden-channels 24 --layers 4 \
-    --coarse-layers 4 --coarse-factor 8 --checkpoint-every 250 --keep-checkpoints 20 --seed 1 "$@"; }
+    --coarse-layers 4 --coarse-factor 8 --checkpoint-every 250 --keep-checkpoints 40 --seed 1 "$@"; }
 reached "$WORK/refiner15" 1500 || refiner --steps 1500 --lr 1e-3 $(resume "$WORK/refiner15")
 reached "$WORK/refiner15" 2500 || refiner --steps 2500 --lr 3e-4 --resume
-refiner --steps 5000 --lr 2e-4 --resume
+refiner --steps 7000 --lr 2e-4 --resume
 
 rm -rf models/embedded
 $didsee average-checkpoints --out models/embedded \
-    $(for s in $(seq 2500 250 5000); do printf '%s/checkpoint-%07d ' "$WORK/refiner15" $s; done)
+    $(for s in $(seq 2500 250 7000); do printf '%s/checkpoint-%07d ' "$WORK/refiner15" $s; done)
 python3 - models/embedded/class_refiner/config.json <<'PY'
 import json, sys
 d = json.load(open(sys.argv[1]))
-d["class_bias"] = [0.0, 0.0, 0.25, 0.25]
+d["class_bias"] = [0.0, 0.0, 0.5, 0.25]
 open(sys.argv[1], "w").write(json.dumps(d, indent=2) + "\n")
 PY
 echo "models/embedded updated; rebuild (cargo build --release -p didsee-service) to embed it, then:"
