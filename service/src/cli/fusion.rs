@@ -102,3 +102,50 @@ fn on_off_flag(s: &str) -> Result<bool, String> {
         _ => Err(format!("{s:?}: must be on or off")),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        fusion: FusionArgs,
+    }
+
+    fn parse(args: &[&str]) -> Result<FusionSettings, String> {
+        Cli::try_parse_from(std::iter::once("didsee").chain(args.iter().copied()))
+            .map(|c| c.fusion.settings())
+            .map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn fusion_settings_default_to_the_library_and_bad_values_name_the_flag() {
+        let defaults = parse(&[]).expect("no flags");
+        assert!(defaults.frame_offset);
+        assert_eq!(
+            defaults.see_through_m,
+            FusionSettings::default().see_through_m
+        );
+        let off = parse(&[
+            "--fusion-frame-offset",
+            "off",
+            "--fusion-see-through-m",
+            "off",
+        ])
+        .expect("off");
+        assert!(!off.frame_offset);
+        assert_eq!(off.see_through_m, None);
+        let e = parse(&["--fusion-frame-offset", "yes"]).expect_err("not on/off");
+        assert!(
+            e.contains("--fusion-frame-offset") && e.contains("on or off"),
+            "{e}"
+        );
+        let e = parse(&["--fusion-class-margin", "3"]).expect_err("out of range");
+        assert!(
+            e.contains("--fusion-class-margin") && e.contains("-2 to 2"),
+            "{e}"
+        );
+    }
+}
